@@ -1,0 +1,54 @@
+//! Calibrator throughput on a 10-million-step score stream (issue: foundation).
+//! Run with `cargo bench --bench calibrators`; prints steps per second per calibrator.
+use cuqds::contract::{BuildCtx, PluginSpec};
+use cuqds::plugins::CALIBRATORS;
+use std::time::Instant;
+
+fn main() {
+    let n: usize = std::env::var("CUQDS_BENCH_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10_000_000);
+    // Exponential scores with a threefold scale jump halfway (a shifted stream).
+    let mut x = 0x2545F4914F6CDD1Du64;
+    let scores: Vec<f64> = (0..n)
+        .map(|i| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+            (if i > n / 2 { 3.0 } else { 1.0 }) * -(1.0 - u).ln()
+        })
+        .collect();
+    let val = &scores[..10_000];
+    let ctx = BuildCtx {
+        path: "calibrator".into(),
+        alpha: 0.1,
+        seed: 0,
+        base_dir: std::path::Path::new("."),
+    };
+    println!("{:<18} {:>14} {:>12}", "calibrator", "steps/s", "ns/step");
+    for name in CALIBRATORS.names() {
+        let mut best = f64::INFINITY;
+        let mut q = Vec::with_capacity(n);
+        for _ in 0..3 {
+            let mut c = CALIBRATORS
+                .build(&PluginSpec::named(name), &ctx)
+                .expect(name);
+            q.clear();
+            c.run(val, &mut q);
+            c.start_test();
+            q.clear();
+            let t0 = Instant::now();
+            c.run(&scores, &mut q);
+            best = best.min(t0.elapsed().as_secs_f64());
+            std::hint::black_box(&q);
+        }
+        println!(
+            "{:<18} {:>14.3e} {:>12.2}",
+            name,
+            n as f64 / best,
+            best * 1e9 / n as f64
+        );
+    }
+}

@@ -1,0 +1,22 @@
+//! # cuqds-contract
+//!
+//! The plugin contract of cuqds, kept apart from the plugin implementations
+//! (`cuqds-plugins`) and from the harness that composes them (`cuqds`):
+//!
+//! * [`data`]: samples, predictions and uncertainty scales (SPEC §2);
+//! * [`traits`]: the plugin families — [`Dataset`], [`BaseModel`], [`Estimator`],
+//!   [`Score`], [`Calibrator`] (SPEC §3–§6);
+//! * [`params`]: `{name, params}` specs, parameter parsing with full key paths, and the
+//!   [`Registry`] that maps YAML names to builders;
+//! * [`error`]: collected configuration [`Problems`] and runtime [`PluginError`]s.
+pub mod data;
+pub mod error;
+pub mod params;
+pub mod traits;
+
+pub use data::{DatasetInfo, Neighbours, Predictions, Sigmas, Splits, Trajectories, D};
+pub use error::{PluginError, PluginResult, Problem, Problems};
+pub use params::{defaults, BuildCtx, Checker, Plugin, PluginSpec, Registered, Registry};
+pub use traits::{
+    is_miss, BaseModel, Calibrator, Dataset, Estimator, OnlineEstimator, Score, Stage,
+};

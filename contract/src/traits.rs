@@ -1,0 +1,103 @@
+//! The five plugin families (SPEC §1–§6). Every trait is object-safe: the harness
+//! holds plugins as `Box<dyn …>` built by name from YAML through a [`crate::Registry`].
+use crate::data::{Predictions, Sigmas, Splits, Trajectories};
+use crate::error::PluginResult;
+
+/// Which stream a step belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stage {
+    Train,
+    Validation,
+    Test,
+}
+
+/// Produces the three splits (SPEC §2).
+pub trait Dataset: Send + Sync {
+    /// Load or generate the splits; each split is in stream (timestamp) order.
+    fn load(&self) -> PluginResult<Splits>;
+    /// Identity of the data for caching and reports (e.g. generator settings or paths).
+    fn describe(&self) -> String;
+}
+
+/// A base trajectory predictor f(x): K modes with probabilities (SPEC §1).
+pub trait BaseModel: Send {
+    /// K, the number of modes returned per sample.
+    fn modes(&self) -> usize;
+    /// Predict every sample of `data` (batched; the order of samples is kept).
+    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions>;
+    /// Fit on the training split (the pipeline's training stage; SPEC §3 step 1). The
+    /// default does nothing: analytic models such as constant velocity need no training.
+    fn fit(&mut self, _train: &Trajectories, _val: &Trajectories) -> PluginResult<()> {
+        Ok(())
+    }
+}
+
+/// An uncertainty estimator: sigma(x) > 0 for the most probable mode (SPEC §5).
+pub trait Estimator: Send {
+    /// Fit on training data after the base model is trained (a no-op for estimators
+    /// without parameters); `model` predicts the training samples if that is needed.
+    fn fit(&mut self, _train: &Trajectories, _model: &dyn BaseModel) -> PluginResult<()> {
+        Ok(())
+    }
+    /// Sigma for every sample of a stream, from inputs and predictions only, or `None`
+    /// if this estimator gives no uncertainty at all (estimator `none`: the base model
+    /// alone, no calibrated metrics).
+    fn sigma(&self, data: &Trajectories, preds: &Predictions) -> PluginResult<Option<Sigmas>>;
+    /// Estimators whose sigma_t depends on outcomes of earlier steps return their online
+    /// interface here; the pipeline then feeds the stream step by step, in order.
+    fn online(&mut self) -> Option<&mut dyn OnlineEstimator> {
+        None
+    }
+}
+
+/// Causal online estimation: `next_sigma` for step t is asked before the outcome of t
+/// is passed to `observe`, so sigma_t can only depend on outcomes of steps < t.
+pub trait OnlineEstimator {
+    /// A new stream starts (validation, then test); the estimator may keep its state.
+    fn begin_stream(&mut self, stage: Stage);
+    /// Sigma (1 or J values) for the next step of the stream.
+    fn next_sigma(&mut self) -> Vec<f64>;
+    /// The outcome of that step: the residual y - f(x) of the top mode, `J × 2`.
+    fn observe(&mut self, residual: &[f64]);
+}
+
+/// A nonconformity score s(x, y) (SPEC §4). The interval f(x) ± q·sigma contains y
+/// exactly when `score <= q`.
+pub trait Score: Send + Sync {
+    /// `pred` and `truth` are `J × 2` row-major; `sigma` has 1 or J entries (> 0).
+    fn score(&self, pred: &[f64], truth: &[f64], sigma: &[f64]) -> f64;
+}
+
+/// An online calibrator over the scalar score stream (SPEC §6).
+///
+/// The pipeline first feeds the validation stream (initialisation), calls
+/// [`Calibrator::start_test`], then feeds the test stream. At each step it reads the
+/// threshold q_{t-1} *before* passing the step's score to `update`.
+pub trait Calibrator: Send {
+    /// The current threshold; may be `+inf` (always covered), never NaN.
+    fn threshold(&self) -> f64;
+    /// Observe the score s_t of the current step (error e_t = 1{s_t > threshold}).
+    fn update(&mut self, score: f64);
+    /// Called once between the validation and the test stream.
+    fn start_test(&mut self) {}
+    /// Feed a whole stream: append q_{t-1} for each step to `thresholds`, then update.
+    /// Calibrators may override this with a tighter loop; results must be identical.
+    fn run(&mut self, scores: &[f64], thresholds: &mut Vec<f64>) {
+        thresholds.reserve(scores.len());
+        for &s in scores {
+            thresholds.push(self.threshold());
+            self.update(s);
+        }
+    }
+    /// A copy of the current state (the validated state is shared by test runs).
+    fn clone_box(&self) -> Box<dyn Calibrator>;
+}
+
+/// The miss indicator e_t = 1{s_t > q}: covered means `s <= q` (inclusive), so an
+/// infinite threshold always covers and a NaN score (never produced by the built-in
+/// scores) counts as a miss.
+#[inline]
+pub fn is_miss(score: f64, threshold: f64) -> bool {
+    // Written as a partial comparison on purpose: NaN compares as "not covered".
+    score.partial_cmp(&threshold).is_none_or(|o| o == std::cmp::Ordering::Greater)
+}

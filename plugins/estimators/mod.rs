@@ -1,0 +1,7 @@
+//! Uncertainty estimators (SPEC §5).
+use cuqds_contract::Estimator;
+
+cuqds_contract::registry!(pub static ESTIMATORS: "estimator", dyn Estimator = [
+    none,
+    constant,
+]);

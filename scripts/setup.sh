@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Idempotent setup shared by the README's two commands: a project-local virtualenv
+# with the exact PyTorch that tch 0.26 needs, and the `.venv/torch` link that
+# `.cargo/config.toml` points LIBTORCH at. Safe to run any number of times.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+TORCH_VERSION="2.13.0"
+VENV=".venv"
+PY="${PYTHON:-python3}"
+
+have_torch() {
+  [ -x "$VENV/bin/python" ] &&
+    [ "$("$VENV/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null)" = "$TORCH_VERSION" ]
+}
+
+if ! have_torch; then
+  echo "[setup] creating $VENV with torch==$TORCH_VERSION (one time, ~2 minutes, ~4.7 GB)" >&2
+  [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==$TORCH_VERSION"
+  have_torch || { echo "[setup] torch $TORCH_VERSION did not install into $VENV" >&2; exit 1; }
+fi
+
+torch_dir="$("$VENV/bin/python" -W ignore -c 'import os, torch; print(os.path.dirname(torch.__file__))' 2>/dev/null)"
+if [ "$(readlink "$VENV/torch" 2>/dev/null)" != "$torch_dir" ]; then
+  ln -sfn "$torch_dir" "$VENV/torch"
+fi
+[ -f "$VENV/torch/lib/libtorch_cpu.so" ] || { echo "[setup] $VENV/torch/lib/libtorch_cpu.so is missing" >&2; exit 1; }

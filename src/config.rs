@@ -1,0 +1,707 @@
+//! Experiment configuration: the one module that reads YAML (SPEC §9).
+//!
+//! A file is parsed section by section so that every problem of the file — unknown
+//! keys, unknown plugin names (with the closest match), wrong types, out-of-range
+//! values, empty matrix axes, problems of individual matrix cells — is collected and
+//! reported at once, each with its key path, before anything runs. Plugins are built
+//! once here purely to check their parameters; the pipeline builds them again when it
+//! runs (builders are cheap and side-effect free).
+use cuqds_contract::params::{closest, join, kind_of};
+use cuqds_contract::{BuildCtx, PluginSpec, Problem, Problems, Registry};
+use cuqds_plugins::{CALIBRATORS, DATASETS, ESTIMATORS, MODELS, SCORES};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use serde_yaml::{Mapping, Value};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// Training settings (SPEC §3 step 1). Analytic base models ignore them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Weight of the base model's loss L1.
+    pub w1: f64,
+    /// Weight of the estimator's loss L2 (0 trains the base model alone).
+    pub w2: f64,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    /// `auto` (CUDA when libtorch sees a GPU), `cpu` or `cuda`.
+    pub device: String,
+    /// libtorch intra-op threads (0 = one per core).
+    pub threads: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            w1: 1.0,
+            w2: 1.0,
+            epochs: 10,
+            batch_size: 256,
+            lr: 1e-3,
+            device: "auto".into(),
+            threads: 0,
+        }
+    }
+}
+
+/// Which accuracy metrics to compute (SPEC §7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// k values for minADE/minFDE/MR/brier-minFDE.
+    pub ks: Vec<usize>,
+    /// Miss-rate threshold on minFDE, metres (strict `>`).
+    pub miss_threshold: f64,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        Self {
+            ks: vec![1, 6],
+            miss_threshold: 2.0,
+        }
+    }
+}
+
+/// What a run writes (SPEC §8).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OutputConfig {
+    /// Output directory; default `results/<name>` (relative to the working directory).
+    pub dir: Option<String>,
+    /// Write `steps.parquet` for every cell.
+    pub steps: bool,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self {
+            dir: None,
+            steps: true,
+        }
+    }
+}
+
+/// The configuration of one matrix cell: everything a single run needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CellConfig {
+    pub seed: u64,
+    pub alpha: f64,
+    pub dataset: PluginSpec,
+    pub model: PluginSpec,
+    pub estimator: PluginSpec,
+    pub score: PluginSpec,
+    pub calibrator: PluginSpec,
+    pub train: TrainConfig,
+    pub metrics: MetricsConfig,
+    pub output: OutputConfig,
+}
+
+impl CellConfig {
+    /// Everything that determines the trained model and its predictions and sigmas:
+    /// cells with equal keys share one training and one inference pass.
+    pub fn inference_key(&self) -> String {
+        serde_json::json!({
+            "seed": self.seed,
+            "dataset": self.dataset,
+            "model": self.model,
+            "estimator": self.estimator,
+            "train": self.train,
+        })
+        .to_string()
+    }
+    pub fn build_ctx<'a>(&self, path: &str, base_dir: &'a Path) -> BuildCtx<'a> {
+        BuildCtx {
+            path: path.to_string(),
+            alpha: self.alpha,
+            seed: self.seed,
+            base_dir,
+        }
+    }
+}
+
+/// One cell of the experiment matrix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    /// Zero-padded index, e.g. `003`.
+    pub id: String,
+    /// (axis, value) pairs that distinguish this cell, in matrix order.
+    pub axes: Vec<(String, String)>,
+    pub config: CellConfig,
+}
+
+/// A checked experiment file.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    pub name: String,
+    pub file: PathBuf,
+    /// Directory of the file; relative paths in parameters resolve against it.
+    pub base_dir: PathBuf,
+    /// Matrix axis names in order.
+    pub axes: Vec<String>,
+    pub cells: Vec<Cell>,
+    /// The file's YAML as read.
+    pub source: String,
+}
+
+impl Experiment {
+    pub fn output_dir(&self) -> PathBuf {
+        match self.cells.first().and_then(|c| c.config.output.dir.clone()) {
+            Some(d) => self.base_dir.join(d),
+            None => PathBuf::from("results").join(&self.name),
+        }
+    }
+}
+
+/// A file that could not be read or has problems.
+#[derive(Debug)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub problems: Problems,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let n = self.problems.0.len();
+        write!(
+            f,
+            "{}: {n} problem{}",
+            self.file.display(),
+            if n == 1 { "" } else { "s" }
+        )?;
+        for p in &self.problems.0 {
+            write!(f, "\n  - {p}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+const TOP_KEYS: &[&str] = &[
+    "name",
+    "seed",
+    "alpha",
+    "dataset",
+    "model",
+    "estimator",
+    "score",
+    "calibrator",
+    "train",
+    "metrics",
+    "output",
+    "matrix",
+];
+
+/// Read and check an experiment file.
+pub fn load(path: &Path) -> Result<Experiment, ConfigError> {
+    let err = |problems: Problems| ConfigError {
+        file: path.to_path_buf(),
+        problems,
+    };
+    let source = std::fs::read_to_string(path)
+        .map_err(|e| err(Problems::one("", format!("cannot read the file: {e}"))))?;
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "experiment".into());
+    let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+    parse(&source, &name, &base_dir)
+        .map(|mut e| {
+            e.file = path.to_path_buf();
+            e
+        })
+        .map_err(err)
+}
+
+/// Parse and check YAML text. `default_name` names the experiment when the file has
+/// no `name:` key.
+pub fn parse(source: &str, default_name: &str, base_dir: &Path) -> Result<Experiment, Problems> {
+    let root: Value = serde_yaml::from_str(source)
+        .map_err(|e| Problems::one("", format!("invalid YAML: {e}")))?;
+    let Value::Mapping(root) = root else {
+        return Err(Problems::one(
+            "",
+            format!(
+                "expected a mapping of settings at the top level, found {}",
+                kind_of(&root)
+            ),
+        ));
+    };
+    let mut problems = Problems::default();
+    for key in root.keys() {
+        match key.as_str() {
+            Some(k) if TOP_KEYS.contains(&k) => {}
+            Some(k) => problems.0.push(cuqds_contract::params::unknown_name(
+                k,
+                "key",
+                k,
+                TOP_KEYS.iter().copied(),
+            )),
+            None => problems.push("", format!("keys must be strings, found {}", kind_of(key))),
+        }
+    }
+    let name = match root.get("name") {
+        None => default_name.to_string(),
+        Some(Value::String(s)) if is_safe_name(s) => s.clone(),
+        Some(v) => {
+            problems.push(
+                "name",
+                format!(
+                    "expected a name of letters, digits, `-`, `_` or `.`, found {}",
+                    show(v)
+                ),
+            );
+            default_name.to_string()
+        }
+    };
+    let (axes, values) = match root.get("matrix") {
+        None | Some(Value::Null) => (Vec::new(), Vec::new()),
+        Some(m) => matrix_axes(m, &mut problems),
+    };
+    let mut base = root.clone();
+    base.remove("matrix");
+    base.remove("name");
+
+    let mut cells = Vec::new();
+    let combos = cartesian(&values.iter().map(Vec::len).collect::<Vec<_>>());
+    for (i, combo) in combos.iter().enumerate() {
+        let mut doc = base.clone();
+        let mut labels = Vec::new();
+        for (a, &choice) in combo.iter().enumerate() {
+            let value = &values[a][choice];
+            if let Err(p) = set_path(&mut doc, &axes[a], value.clone()) {
+                problems.push(format!("matrix.{}", axes[a]), p);
+            }
+            labels.push((axes[a].clone(), show(value)));
+        }
+        match check_cell(&doc, base_dir) {
+            Ok(config) => cells.push(Cell {
+                id: format!("{i:03}"),
+                axes: labels,
+                config,
+            }),
+            Err(ps) => {
+                for p in ps.0 {
+                    let p = relocate(p, &axes, combo);
+                    if !problems.0.contains(&p) {
+                        problems.0.push(p);
+                    }
+                }
+            }
+        }
+    }
+    if cells.is_empty() && problems.is_empty() {
+        problems.push("matrix", "the matrix has no cells");
+    }
+    problems.into_result(Experiment {
+        name,
+        file: PathBuf::new(),
+        base_dir: base_dir.to_path_buf(),
+        axes,
+        cells,
+        source: source.to_string(),
+    })
+}
+
+fn is_safe_name(s: &str) -> bool {
+    !s.is_empty()
+        && !s.starts_with('.')
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+}
+
+/// A problem inside an axis' value points at the matrix entry that set it.
+fn relocate(p: Problem, axes: &[String], combo: &[usize]) -> Problem {
+    for (a, axis) in axes.iter().enumerate() {
+        if p.path == *axis || p.path.starts_with(&format!("{axis}.")) {
+            return Problem::new(
+                format!("matrix.{axis}[{}]{}", combo[a], &p.path[axis.len()..]),
+                p.message,
+            );
+        }
+    }
+    p
+}
+
+fn matrix_axes(m: &Value, problems: &mut Problems) -> (Vec<String>, Vec<Vec<Value>>) {
+    let Value::Mapping(m) = m else {
+        problems.push(
+            "matrix",
+            format!(
+                "expected a mapping of axis → list of values, found {}",
+                kind_of(m)
+            ),
+        );
+        return (Vec::new(), Vec::new());
+    };
+    let (mut axes, mut values) = (Vec::new(), Vec::new());
+    for (k, v) in m {
+        let Some(axis) = k.as_str() else {
+            problems.push(
+                "matrix",
+                format!("axis names must be strings, found {}", kind_of(k)),
+            );
+            continue;
+        };
+        let path = join("matrix", axis);
+        let root = axis.split('.').next().unwrap_or_default();
+        if !TOP_KEYS.contains(&root) || root == "matrix" || root == "name" {
+            let known = TOP_KEYS
+                .iter()
+                .copied()
+                .filter(|k| !matches!(*k, "matrix" | "name"));
+            problems.0.push(cuqds_contract::params::unknown_name(
+                &path,
+                "matrix axis",
+                root,
+                known,
+            ));
+            continue;
+        }
+        match v {
+            Value::Sequence(s) if s.is_empty() => {
+                problems.push(path, "an axis must list at least one value")
+            }
+            Value::Sequence(s) => {
+                axes.push(axis.to_string());
+                values.push(s.clone());
+            }
+            other => problems.push(
+                path,
+                format!("expected a list of values, found {}", kind_of(other)),
+            ),
+        }
+    }
+    (axes, values)
+}
+
+/// All index combinations, last axis fastest; one empty combination for no axes.
+fn cartesian(sizes: &[usize]) -> Vec<Vec<usize>> {
+    let mut out = vec![Vec::new()];
+    for &n in sizes {
+        out = out
+            .into_iter()
+            .flat_map(|c| {
+                (0..n).map(move |i| {
+                    let mut c = c.clone();
+                    c.push(i);
+                    c
+                })
+            })
+            .collect();
+    }
+    out
+}
+
+/// Set a dotted key path in a YAML mapping, creating intermediate mappings.
+fn set_path(doc: &mut Mapping, path: &str, value: Value) -> Result<(), String> {
+    let parts: Vec<&str> = path.split('.').collect();
+    let mut cur = doc;
+    for (i, part) in parts.iter().enumerate() {
+        let key = Value::String(part.to_string());
+        if i + 1 == parts.len() {
+            cur.insert(key, value);
+            return Ok(());
+        }
+        let entry = cur
+            .entry(key)
+            .or_insert_with(|| Value::Mapping(Mapping::new()));
+        if entry.is_null() {
+            *entry = Value::Mapping(Mapping::new());
+        }
+        cur = match entry {
+            Value::Mapping(m) => m,
+            other => {
+                return Err(format!(
+                    "`{}` is {}, not a mapping",
+                    parts[..=i].join("."),
+                    kind_of(other)
+                ))
+            }
+        };
+    }
+    Ok(())
+}
+
+/// A short one-line rendering of a YAML value (axis labels, messages).
+pub fn show(v: &Value) -> String {
+    match v {
+        Value::String(s) => s.clone(),
+        Value::Number(n) => n.to_string(),
+        Value::Bool(b) => b.to_string(),
+        Value::Null => "null".into(),
+        Value::Mapping(m) if m.get("name").is_some() && m.len() <= 2 => {
+            let name = show(&m["name"]);
+            match m.get("params") {
+                Some(Value::Mapping(p)) if !p.is_empty() => {
+                    let ps: Vec<String> = p
+                        .iter()
+                        .map(|(k, v)| format!("{}={}", show(k), show(v)))
+                        .collect();
+                    format!("{name}({})", ps.join(","))
+                }
+                _ => name,
+            }
+        }
+        other => serde_json::to_string(other).unwrap_or_default(),
+    }
+}
+
+/// Deserialize `doc[key]` (or the default when absent), recording problems.
+fn section<T: DeserializeOwned + Default>(doc: &Mapping, key: &str, problems: &mut Problems) -> T {
+    match doc.get(key) {
+        None | Some(Value::Null) => T::default(),
+        Some(v) => match serde_path_to_error::deserialize::<_, T>(v.clone()) {
+            Ok(t) => t,
+            Err(e) => {
+                let inner = e.path().to_string();
+                let path = if inner == "." {
+                    key.to_string()
+                } else {
+                    join(key, &inner)
+                };
+                problems.push(path, friendly(&e.inner().to_string()));
+                T::default()
+            }
+        },
+    }
+}
+
+/// serde's "unknown field `x`, expected one of `a`, `b`" gains a suggestion.
+fn friendly(msg: &str) -> String {
+    let msg = msg.split(" at line ").next().unwrap_or(msg).to_string();
+    if let Some(rest) = msg.strip_prefix("unknown field `") {
+        if let Some((field, tail)) = rest.split_once('`') {
+            let known: Vec<&str> = tail.split('`').skip(1).step_by(2).collect();
+            if let Some(best) = closest(field, known.iter().copied()) {
+                return format!("{msg} (did you mean `{best}`?)");
+            }
+        }
+    }
+    msg
+}
+
+fn plugin_spec(
+    doc: &Mapping,
+    key: &str,
+    default: Option<&str>,
+    problems: &mut Problems,
+) -> Option<PluginSpec> {
+    match doc.get(key) {
+        None | Some(Value::Null) => match default {
+            Some(d) => Some(PluginSpec::named(d)),
+            None => {
+                problems.push(key, "missing: expected `{ name: ..., params: {...} }`");
+                None
+            }
+        },
+        // A bare string is shorthand for `{ name: ... }`.
+        Some(Value::String(s)) => Some(PluginSpec::named(s)),
+        Some(v) => match serde_path_to_error::deserialize::<_, PluginSpec>(v.clone()) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                let inner = e.path().to_string();
+                let path = if inner == "." {
+                    key.to_string()
+                } else {
+                    join(key, &inner)
+                };
+                problems.push(path, friendly(&e.inner().to_string()));
+                None
+            }
+        },
+    }
+}
+
+fn check_plugin<T: ?Sized>(
+    registry: &Registry<T>,
+    spec: &Option<PluginSpec>,
+    key: &str,
+    alpha: f64,
+    seed: u64,
+    base_dir: &Path,
+    problems: &mut Problems,
+) {
+    if let Some(spec) = spec {
+        let ctx = BuildCtx {
+            path: key.to_string(),
+            alpha,
+            seed,
+            base_dir,
+        };
+        if let Err(ps) = registry.build(spec, &ctx) {
+            problems.0.extend(ps.0);
+        }
+    }
+}
+
+/// Check one fully resolved cell document.
+fn check_cell(doc: &Mapping, base_dir: &Path) -> Result<CellConfig, Problems> {
+    let mut problems = Problems::default();
+    let seed: u64 = match doc.get("seed") {
+        None => 0,
+        Some(v) => v.as_u64().unwrap_or_else(|| {
+            problems.push(
+                "seed",
+                format!("expected a non-negative integer, found {}", show(v)),
+            );
+            0
+        }),
+    };
+    let alpha = match doc.get("alpha") {
+        None => 0.1,
+        Some(v) => match v.as_f64() {
+            Some(a) if a > 0.0 && a < 1.0 => a,
+            _ => {
+                problems.push(
+                    "alpha",
+                    format!("expected a number in (0, 1), found {}", show(v)),
+                );
+                0.1
+            }
+        },
+    };
+    let dataset = plugin_spec(doc, "dataset", Some("synthetic"), &mut problems);
+    let model = plugin_spec(doc, "model", None, &mut problems);
+    let estimator = plugin_spec(doc, "estimator", Some("constant"), &mut problems);
+    let score = plugin_spec(doc, "score", Some("box"), &mut problems);
+    let calibrator = plugin_spec(doc, "calibrator", Some("p_control"), &mut problems);
+    let train: TrainConfig = section(doc, "train", &mut problems);
+    let metrics: MetricsConfig = section(doc, "metrics", &mut problems);
+    let output: OutputConfig = section(doc, "output", &mut problems);
+
+    check_plugin(
+        &DATASETS,
+        &dataset,
+        "dataset",
+        alpha,
+        seed,
+        base_dir,
+        &mut problems,
+    );
+    check_plugin(
+        &MODELS,
+        &model,
+        "model",
+        alpha,
+        seed,
+        base_dir,
+        &mut problems,
+    );
+    check_plugin(
+        &ESTIMATORS,
+        &estimator,
+        "estimator",
+        alpha,
+        seed,
+        base_dir,
+        &mut problems,
+    );
+    check_plugin(
+        &SCORES,
+        &score,
+        "score",
+        alpha,
+        seed,
+        base_dir,
+        &mut problems,
+    );
+    check_plugin(
+        &CALIBRATORS,
+        &calibrator,
+        "calibrator",
+        alpha,
+        seed,
+        base_dir,
+        &mut problems,
+    );
+
+    if train.w1 < 0.0 || !train.w1.is_finite() {
+        problems.push(
+            "train.w1",
+            format!("expected a finite number >= 0, found {}", train.w1),
+        );
+    }
+    if train.w2 < 0.0 || !train.w2.is_finite() {
+        problems.push(
+            "train.w2",
+            format!("expected a finite number >= 0, found {}", train.w2),
+        );
+    }
+    if train.batch_size == 0 {
+        problems.push("train.batch_size", "expected an integer >= 1, found 0");
+    }
+    if !(train.lr > 0.0 && train.lr.is_finite()) {
+        problems.push(
+            "train.lr",
+            format!("expected a finite number > 0, found {}", train.lr),
+        );
+    }
+    if !["auto", "cpu", "cuda"].contains(&train.device.as_str()) {
+        problems.push(
+            "train.device",
+            format!("expected one of auto, cpu, cuda, found {}", train.device),
+        );
+    }
+    if metrics.ks.is_empty() || metrics.ks.contains(&0) {
+        problems.push("metrics.ks", "expected a non-empty list of integers >= 1");
+    }
+    if metrics.miss_threshold.is_nan() || metrics.miss_threshold <= 0.0 {
+        problems.push(
+            "metrics.miss_threshold",
+            format!("expected a number > 0, found {}", metrics.miss_threshold),
+        );
+    }
+    match (dataset, model, estimator, score, calibrator) {
+        (Some(dataset), Some(model), Some(estimator), Some(score), Some(calibrator))
+            if problems.is_empty() =>
+        {
+            Ok(CellConfig {
+                seed,
+                alpha,
+                dataset,
+                model,
+                estimator,
+                score,
+                calibrator,
+                train,
+                metrics,
+                output,
+            })
+        }
+        _ => Err(problems),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matrix_expands_last_axis_fastest() {
+        let e = parse(
+            "model: {name: constant_velocity}\nmatrix:\n  alpha: [0.1, 0.2]\n  calibrator: [none, {name: p_control, params: {beta: 0.1}}]\n",
+            "t",
+            Path::new("."),
+        )
+        .unwrap();
+        assert_eq!(e.cells.len(), 4);
+        assert_eq!(e.cells[1].axes[1].1, "p_control(beta=0.1)");
+        assert_eq!(e.cells[2].config.alpha, 0.2);
+        assert_eq!(
+            e.cells[0].config.inference_key(),
+            e.cells[3].config.inference_key()
+        );
+    }
+
+    #[test]
+    fn cartesian_sizes() {
+        assert_eq!(cartesian(&[]).len(), 1);
+        assert_eq!(cartesian(&[2, 3]).len(), 6);
+        assert_eq!(cartesian(&[2, 0]).len(), 0);
+    }
+}

@@ -1,0 +1,17 @@
+//! # cuqds — the harness
+//!
+//! Composes the plugins of `cuqds-plugins` through the contract of `cuqds-contract`:
+//! [`config`] reads and checks experiment files (SPEC §9), [`pipeline`] runs the
+//! training, validation and online test stages (SPEC §3), [`metrics`] computes SPEC §7,
+//! and [`rundir`] / [`output`] / [`tables`] write SPEC §8's outputs.
+pub mod config;
+pub mod metrics;
+pub mod output;
+pub mod pipeline;
+pub mod progress;
+pub mod rundir;
+pub mod tables;
+pub mod torch;
+
+pub use cuqds_contract as contract;
+pub use cuqds_plugins as plugins;

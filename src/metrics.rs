@@ -1,0 +1,339 @@
+//! Metrics of SPEC §7: Argoverse accuracy rules, coverage, NLL and interval widths.
+//!
+//! Conventions the SPEC leaves open, decided here:
+//! * all-zero mode probabilities count as uniform when renormalising;
+//! * a negative threshold q gives an empty interval: half-width max(q, 0)·sigma;
+//! * an infinite threshold gives an infinite half-width and an infinite NLL (the
+//!   Gaussian with infinite scale has zero density); means over steps are then +inf and
+//!   are reported as such — never NaN. `infinite_share` says how often it happened;
+//! * quantiles of widths use linear interpolation between order statistics (an
+//!   infinite neighbour with non-zero weight gives +inf).
+use cuqds_contract::{is_miss, Predictions, Sigmas, Trajectories, D};
+
+/// Ordered metric names and values; `None` = not applicable (e.g. no estimator).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Metrics(pub Vec<(String, Option<f64>)>);
+
+impl Metrics {
+    pub fn push(&mut self, name: impl Into<String>, v: Option<f64>) {
+        self.0.push((name.into(), v));
+    }
+    pub fn get(&self, name: &str) -> Option<f64> {
+        self.0.iter().find(|(n, _)| n == name).and_then(|(_, v)| *v)
+    }
+    pub fn extend(&mut self, other: Metrics) {
+        self.0.extend(other.0);
+    }
+}
+
+/// Per-step accuracy of one sample for one k: (minADE, minFDE, renormalised p).
+pub fn step_accuracy(preds: &Predictions, i: usize, truth: &[f64], k: usize) -> (f64, f64, f64) {
+    let probs = preds.probs_of(i);
+    let mut order: Vec<usize> = (0..probs.len()).collect();
+    // Stable sort, descending by probability: equal probabilities keep mode order.
+    order.sort_by(|&a, &b| probs[b].total_cmp(&probs[a]));
+    order.truncate(k.max(1));
+    let total: f64 = order.iter().map(|&m| probs[m]).sum();
+    let mut best: Option<(f64, f64, f64)> = None;
+    for &m in &order {
+        let (ade, fde) = ade_fde(preds.mode(i, m), truth);
+        let p = if total > 0.0 {
+            probs[m] / total
+        } else {
+            1.0 / order.len() as f64
+        };
+        if best.is_none_or(|b| fde < b.1) {
+            best = Some((ade, fde, p));
+        }
+    }
+    best.unwrap_or((f64::INFINITY, f64::INFINITY, 0.0))
+}
+
+/// Average and final displacement error of one mode.
+pub fn ade_fde(mode: &[f64], truth: &[f64]) -> (f64, f64) {
+    let mut sum = 0.0;
+    let mut last = 0.0;
+    let mut n = 0;
+    for (p, t) in mode.chunks_exact(D).zip(truth.chunks_exact(D)) {
+        last = (p[0] - t[0]).hypot(p[1] - t[1]);
+        sum += last;
+        n += 1;
+    }
+    (sum / n.max(1) as f64, last)
+}
+
+/// Per-step accuracy columns for every k: `ade[k_index][step]`, `fde[...]`, `p[...]`.
+pub struct StepAccuracy {
+    pub ks: Vec<usize>,
+    pub ade: Vec<Vec<f64>>,
+    pub fde: Vec<Vec<f64>>,
+    pub prob: Vec<Vec<f64>>,
+}
+
+pub fn accuracy(data: &Trajectories, preds: &Predictions, ks: &[usize]) -> StepAccuracy {
+    use rayon::prelude::*;
+    let per: Vec<Vec<(f64, f64, f64)>> = (0..data.len())
+        .into_par_iter()
+        .map(|i| {
+            ks.iter()
+                .map(|&k| step_accuracy(preds, i, data.future_of(i), k))
+                .collect()
+        })
+        .collect();
+    let col = |kk: usize, f: fn(&(f64, f64, f64)) -> f64| {
+        per.iter().map(|r| f(&r[kk])).collect::<Vec<_>>()
+    };
+    StepAccuracy {
+        ks: ks.to_vec(),
+        ade: (0..ks.len()).map(|kk| col(kk, |r| r.0)).collect(),
+        fde: (0..ks.len()).map(|kk| col(kk, |r| r.1)).collect(),
+        prob: (0..ks.len()).map(|kk| col(kk, |r| r.2)).collect(),
+    }
+}
+
+fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v {
+        s += x;
+        n += 1;
+    }
+    (n > 0).then(|| s / n as f64)
+}
+
+/// minADE_k, minFDE_k, MR_k, brier-minFDE_k for every k.
+pub fn accuracy_metrics(acc: &StepAccuracy, miss_threshold: f64) -> Metrics {
+    let mut m = Metrics::default();
+    for (kk, k) in acc.ks.iter().enumerate() {
+        m.push(format!("min_ade_{k}"), mean(acc.ade[kk].iter().copied()));
+        m.push(format!("min_fde_{k}"), mean(acc.fde[kk].iter().copied()));
+        m.push(
+            format!("mr_{k}"),
+            mean(
+                acc.fde[kk]
+                    .iter()
+                    .map(|&f| (f > miss_threshold) as u8 as f64),
+            ),
+        );
+        m.push(
+            format!("brier_min_fde_{k}"),
+            mean(
+                acc.fde[kk]
+                    .iter()
+                    .zip(&acc.prob[kk])
+                    .map(|(f, p)| f + (1.0 - p) * (1.0 - p)),
+            ),
+        );
+    }
+    m
+}
+
+/// Squared residual of the top mode per future step, `[N, J]` (summed over x and y).
+pub fn top_mode_sq_residuals(data: &Trajectories, preds: &Predictions) -> Vec<f64> {
+    let mut out = Vec::with_capacity(data.len() * data.pred_len);
+    for i in 0..data.len() {
+        let m = preds.mode(i, preds.top_mode(i));
+        for (p, t) in m.chunks_exact(D).zip(data.future_of(i).chunks_exact(D)) {
+            out.push((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2));
+        }
+    }
+    out
+}
+
+pub const SCALE_FLOOR: f64 = 1e-6;
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+
+/// -log N(y; f, (q sigma)^2 I) summed over the J×2 coordinates of one step.
+pub fn step_nll(q: f64, sigma: &[f64], sq_res: &[f64]) -> f64 {
+    let mut nll = 0.0;
+    for (j, r2) in sq_res.iter().enumerate() {
+        let s = if sigma.len() == 1 { sigma[0] } else { sigma[j] };
+        let scale = (q * s).max(SCALE_FLOOR);
+        if scale.is_infinite() {
+            return f64::INFINITY;
+        }
+        nll += r2 / (2.0 * scale * scale) + D as f64 * (scale.ln() + HALF_LN_2PI);
+    }
+    nll
+}
+
+/// Linear-interpolation quantile of sorted values (see module docs for infinities).
+pub fn quantile_sorted(sorted: &[f64], p: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let h = (sorted.len() - 1) as f64 * p;
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    let w = h - lo as f64;
+    Some(if w == 0.0 || lo == hi {
+        sorted[lo]
+    } else if sorted[hi].is_infinite() {
+        f64::INFINITY
+    } else {
+        sorted[lo] + w * (sorted[hi] - sorted[lo])
+    })
+}
+
+/// Calibration metrics of one calibrator on the test stream.
+pub struct CalibrationInput<'a> {
+    pub alpha: f64,
+    pub scores: &'a [f64],
+    /// q_{t-1} at each step.
+    pub thresholds: &'a [f64],
+    pub sigma: &'a Sigmas,
+    /// `[N, J]` squared top-mode residuals.
+    pub sq_res: &'a [f64],
+    pub pred_len: usize,
+}
+
+pub fn half_width(q: f64, sigma_scalar: f64) -> f64 {
+    if q.is_infinite() && q > 0.0 {
+        f64::INFINITY
+    } else {
+        q.max(0.0) * sigma_scalar
+    }
+}
+
+pub fn calibration_metrics(c: &CalibrationInput) -> Metrics {
+    let n = c.scores.len();
+    let covered: Vec<bool> = c
+        .scores
+        .iter()
+        .zip(c.thresholds)
+        .map(|(&s, &q)| !is_miss(s, q))
+        .collect();
+    let cr = mean(covered.iter().map(|&b| b as u8 as f64));
+    let mut m = Metrics::default();
+    m.push("cr", cr);
+    m.push("coverage_gap", cr.map(|cr| (cr - (1.0 - c.alpha)).abs()));
+    // Coverage per quarter of the stream: shows how coverage moves under the shift.
+    for qi in 0..4 {
+        let (a, b) = (qi * n / 4, (qi + 1) * n / 4);
+        m.push(
+            format!("cr_q{}", qi + 1),
+            mean(covered[a..b].iter().map(|&x| x as u8 as f64)),
+        );
+    }
+    let j = c.pred_len;
+    let nll = |unit: bool| {
+        mean((0..n).map(|i| {
+            let q = if unit { 1.0 } else { c.thresholds[i] };
+            step_nll(q, c.sigma.of(i), &c.sq_res[i * j..(i + 1) * j])
+        }))
+    };
+    m.push("nll", nll(false));
+    m.push("nll_raw", nll(true));
+    let mut widths: Vec<f64> = (0..n)
+        .map(|i| half_width(c.thresholds[i], c.sigma.scalar(i)))
+        .collect();
+    m.push("half_width_mean", mean(widths.iter().copied()));
+    widths.sort_by(f64::total_cmp);
+    m.push("half_width_median", quantile_sorted(&widths, 0.5));
+    m.push("half_width_p90", quantile_sorted(&widths, 0.9));
+    m.push(
+        "infinite_share",
+        mean(
+            c.thresholds
+                .iter()
+                .map(|q| (q.is_infinite() && *q > 0.0) as u8 as f64),
+        ),
+    );
+    m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn preds(modes: Vec<Vec<[f64; 2]>>, probs: Vec<f64>) -> Predictions {
+        let j = modes[0].len();
+        Predictions {
+            modes_per_sample: modes.len(),
+            pred_len: j,
+            modes: modes.into_iter().flatten().flatten().collect(),
+            probs,
+        }
+    }
+
+    #[test]
+    fn argoverse_selection_rule() {
+        // truth: (0,0) -> (0,2). Mode 0: FDE 1; mode 1: FDE 0 but ADE larger; mode 2: FDE 3.
+        let truth = [0.0, 0.0, 0.0, 2.0];
+        let p = preds(
+            vec![
+                vec![[0.0, 0.0], [1.0, 2.0]],
+                vec![[3.0, 0.0], [0.0, 2.0]],
+                vec![[0.0, 0.0], [0.0, 5.0]],
+            ],
+            vec![0.5, 0.3, 0.2],
+        );
+        // k = 1: the most probable mode.
+        let (ade, fde, pr) = step_accuracy(&p, 0, &truth, 1);
+        assert_eq!((ade, fde, pr), (0.5, 1.0, 1.0));
+        // k = 2: mode 1 wins on FDE; minADE is the ADE of that same mode (1.5), not the
+        // smaller ADE of mode 0.
+        let (ade, fde, pr) = step_accuracy(&p, 0, &truth, 2);
+        assert_eq!((ade, fde), (1.5, 0.0));
+        assert!((pr - 0.375).abs() < 1e-12);
+        // k larger than K uses every mode.
+        assert_eq!(step_accuracy(&p, 0, &truth, 6).1, 0.0);
+    }
+
+    #[test]
+    fn ties_and_unnormalised_probabilities() {
+        let truth = [0.0, 1.0];
+        // Equal FDE: the first in probability order wins. Equal probabilities keep mode
+        // order (stable sort).
+        let p = preds(vec![vec![[1.0, 1.0]], vec![[-1.0, 1.0]]], vec![2.0, 2.0]);
+        let (_, fde, pr) = step_accuracy(&p, 0, &truth, 2);
+        assert_eq!((fde, pr), (1.0, 0.5));
+        // k = 1 with a tie in probability picks mode 0.
+        let p2 = preds(vec![vec![[0.0, 3.0]], vec![[0.0, 1.0]]], vec![3.0, 3.0]);
+        assert_eq!(step_accuracy(&p2, 0, &truth, 1).1, 2.0);
+        // All-zero probabilities: uniform.
+        let p3 = preds(vec![vec![[0.0, 1.0]], vec![[0.0, 2.0]]], vec![0.0, 0.0]);
+        assert_eq!(step_accuracy(&p3, 0, &truth, 2).2, 0.5);
+        // Brier with unnormalised probabilities renormalises first: p = 1/4.
+        let p4 = preds(vec![vec![[0.0, 5.0]], vec![[0.0, 1.0]]], vec![3.0, 1.0]);
+        let mut acc_t = Trajectories::new(0, 1, 0.1);
+        acc_t.ids.push(0);
+        acc_t.scene.push(0);
+        acc_t.timestamp.push(0.0);
+        acc_t.future.extend(truth);
+        let acc = accuracy(&acc_t, &p4, &[2]);
+        let m = accuracy_metrics(&acc, 2.0);
+        assert_eq!(m.get("min_fde_2"), Some(0.0));
+        assert_eq!(m.get("brier_min_fde_2"), Some(0.5625));
+        assert_eq!(m.get("mr_2"), Some(0.0));
+    }
+
+    #[test]
+    fn nll_matches_closed_form_and_handles_infinity() {
+        // One step, residual (1, 0), scale 2: 2 coordinates.
+        let v = step_nll(2.0, &[1.0], &[1.0]);
+        let want = 1.0 / 8.0 + 2.0 * (2f64.ln() + HALF_LN_2PI);
+        assert!((v - want).abs() < 1e-12);
+        assert_eq!(step_nll(f64::INFINITY, &[1.0], &[1.0]), f64::INFINITY);
+        assert!(step_nll(0.0, &[1.0], &[0.0]).is_finite());
+    }
+
+    #[test]
+    fn widths_and_coverage() {
+        let scores = [0.5, 2.0, 1.0, 3.0];
+        let qs = [1.0, 1.0, f64::INFINITY, -1.0];
+        let sigma = Sigmas::constant(4, 2.0);
+        let m = calibration_metrics(&CalibrationInput {
+            alpha: 0.5,
+            scores: &scores,
+            thresholds: &qs,
+            sigma: &sigma,
+            sq_res: &[0.0; 4],
+            pred_len: 1,
+        });
+        assert_eq!(m.get("cr"), Some(0.5));
+        assert_eq!(m.get("coverage_gap"), Some(0.0));
+        assert_eq!(m.get("infinite_share"), Some(0.25));
+        assert_eq!(m.get("half_width_mean"), Some(f64::INFINITY));
+        assert_eq!(m.get("half_width_median"), Some(2.0));
+        assert!(m.0.iter().all(|(_, v)| v.is_none_or(|v| !v.is_nan())));
+    }
+}

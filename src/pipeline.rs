@@ -1,0 +1,373 @@
+//! The pipeline of SPEC §3 (paper Algorithms 1 and 2), composed from plugins.
+//!
+//! Cells are grouped by [`CellConfig::inference_key`]: each group loads its data,
+//! trains once, predicts the validation and test streams once (batched), computes
+//! sigma (step by step only for causal online estimators), and then every calibrator
+//! cell of the group runs over the scalar score stream: validation pass to initialise,
+//! then the test stream in order, reading q_{t-1} before observing s_t.
+use crate::config::{Cell, CellConfig, Experiment};
+use crate::metrics::{self, Metrics, StepAccuracy};
+use crate::progress::Progress;
+use cuqds_contract::{
+    BaseModel, DatasetInfo, Estimator, PluginError, Predictions, Problems, Sigmas, Splits, Stage,
+    Trajectories,
+};
+use cuqds_plugins::{CALIBRATORS, DATASETS, ESTIMATORS, MODELS, SCORES};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("{0}")]
+    Config(Problems),
+    #[error("{0}")]
+    Plugin(#[from] PluginError),
+    #[error("{0}")]
+    Output(#[from] crate::output::OutputError),
+}
+
+impl RunError {
+    /// 2 for bad configuration or input data, 1 for failures at run time.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            RunError::Config(_) => 2,
+            RunError::Plugin(e) if e.is_bad_input() => 2,
+            _ => 1,
+        }
+    }
+}
+
+/// What the test stream of one calibrator cell produced.
+pub struct CellResult {
+    pub cell: Cell,
+    pub metrics: Metrics,
+    /// Calibrator wall time per test step, nanoseconds (not part of `summary.json`,
+    /// which must be reproducible byte for byte).
+    pub ns_per_step: Option<f64>,
+    pub info: Arc<DatasetInfo>,
+}
+
+/// Per-step columns shared by every cell of an inference group.
+struct Stream {
+    data: Trajectories,
+    preds: Predictions,
+    sigma: Option<Sigmas>,
+}
+
+/// Everything computed once per inference group.
+struct Group {
+    info: Arc<DatasetInfo>,
+    val: Stream,
+    test: Stream,
+    /// `[N_test, J]` squared top-mode residuals.
+    sq_res: Vec<f64>,
+}
+
+/// Called with each finished cell so that outputs are written as soon as they exist.
+pub trait CellSink {
+    fn cell_done(&mut self, result: &CellResult, steps: StepColumns) -> Result<(), RunError>;
+}
+
+/// Per-step output of one cell (SPEC §8 `steps.parquet`).
+pub struct StepColumns<'a> {
+    pub data: &'a Trajectories,
+    pub sigma: Option<&'a Sigmas>,
+    pub thresholds: Option<&'a [f64]>,
+    pub scores: Option<&'a [f64]>,
+    pub accuracy: &'a StepAccuracy,
+}
+
+fn build<T: ?Sized>(
+    reg: &cuqds_contract::Registry<T>,
+    spec: &cuqds_contract::PluginSpec,
+    key: &str,
+    cfg: &CellConfig,
+    base: &Path,
+) -> Result<Box<T>, RunError> {
+    reg.build(spec, &cfg.build_ctx(key, base))
+        .map_err(RunError::Config)
+}
+
+fn bad_output(plugin: &str, what: String) -> RunError {
+    RunError::Plugin(PluginError::runtime(format!(
+        "{plugin} returned invalid output: {what}"
+    )))
+}
+
+fn predict(
+    model: &dyn BaseModel,
+    name: &str,
+    data: &Trajectories,
+) -> Result<Predictions, RunError> {
+    let p = model.predict(data)?;
+    p.validate(data.len()).map_err(|e| bad_output(name, e))?;
+    if p.pred_len != data.pred_len {
+        return Err(bad_output(
+            name,
+            format!(
+                "{} future steps, the data have {}",
+                p.pred_len, data.pred_len
+            ),
+        ));
+    }
+    Ok(p)
+}
+
+fn check_sigma(s: &Sigmas, n: usize, j: usize, name: &str) -> Result<(), RunError> {
+    if s.per_sample != 1 && s.per_sample != j {
+        return Err(bad_output(
+            name,
+            format!("{} sigmas per sample, expected 1 or {j}", s.per_sample),
+        ));
+    }
+    if s.values.len() != n * s.per_sample {
+        return Err(bad_output(
+            name,
+            format!("{} sigma values for {n} samples", s.values.len()),
+        ));
+    }
+    if let Some(v) = s.values.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+        return Err(bad_output(
+            name,
+            format!("sigma {v} (sigma must be finite and > 0)"),
+        ));
+    }
+    Ok(())
+}
+
+/// Residual y − f(x) of the top mode of sample i, `J × 2`.
+fn residual(data: &Trajectories, preds: &Predictions, i: usize) -> Vec<f64> {
+    let m = preds.mode(i, preds.top_mode(i));
+    data.future_of(i)
+        .iter()
+        .zip(m)
+        .map(|(y, f)| y - f)
+        .collect()
+}
+
+/// Sigma of both streams: batched, or causal step by step for online estimators.
+fn sigmas(
+    est: &mut dyn Estimator,
+    name: &str,
+    val: &Stream,
+    test: &Stream,
+) -> Result<(Option<Sigmas>, Option<Sigmas>), RunError> {
+    let j = val.data.pred_len;
+    let (sv, st) = if let Some(online) = est.online() {
+        let mut out = Vec::new();
+        for (stage, s) in [(Stage::Validation, val), (Stage::Test, test)] {
+            online.begin_stream(stage);
+            let mut sig = Sigmas::default();
+            for i in 0..s.data.len() {
+                let v = online.next_sigma();
+                if sig.per_sample == 0 {
+                    sig.per_sample = v.len();
+                }
+                if v.len() != sig.per_sample {
+                    return Err(bad_output(
+                        name,
+                        "a varying number of sigmas per step".into(),
+                    ));
+                }
+                sig.values.extend(v);
+                online.observe(&residual(&s.data, &s.preds, i));
+            }
+            out.push(Some(sig));
+        }
+        (out[0].take(), out[1].take())
+    } else {
+        (
+            est.sigma(&val.data, &val.preds)?,
+            est.sigma(&test.data, &test.preds)?,
+        )
+    };
+    for (s, stream) in [(&sv, val), (&st, test)] {
+        if let Some(s) = s {
+            check_sigma(s, stream.data.len(), j, name)?;
+        }
+    }
+    Ok((sv, st))
+}
+
+fn scores(score: &dyn cuqds_contract::Score, s: &Stream, sigma: &Sigmas) -> Vec<f64> {
+    use rayon::prelude::*;
+    (0..s.data.len())
+        .into_par_iter()
+        .map(|i| {
+            score.score(
+                s.preds.mode(i, s.preds.top_mode(i)),
+                s.data.future_of(i),
+                sigma.of(i),
+            )
+        })
+        .collect()
+}
+
+/// Run every cell of an experiment, handing each finished cell to `sink`.
+pub fn run(
+    exp: &Experiment,
+    progress: &Progress,
+    sink: &mut dyn CellSink,
+) -> Result<Vec<CellResult>, RunError> {
+    let base = exp.base_dir.as_path();
+    // Groups in order of first appearance.
+    let mut order: Vec<String> = Vec::new();
+    let mut groups: HashMap<String, Vec<&Cell>> = HashMap::new();
+    for c in &exp.cells {
+        let key = c.config.inference_key();
+        if !groups.contains_key(&key) {
+            order.push(key.clone());
+        }
+        groups.entry(key).or_default().push(c);
+    }
+    let mut data_cache: HashMap<String, Arc<Splits>> = HashMap::new();
+    let mut results = Vec::new();
+    let cells_bar = progress.bar(exp.cells.len() as u64, "cells");
+    for (gi, key) in order.iter().enumerate() {
+        let cells = &groups[key];
+        let cfg = &cells[0].config;
+        let tag = format!("[group {}/{}]", gi + 1, order.len());
+
+        let data_key = serde_json::json!({"seed": cfg.seed, "dataset": cfg.dataset}).to_string();
+        let splits = match data_cache.get(&data_key) {
+            Some(s) => s.clone(),
+            None => {
+                let sp = progress.spinner(format!("{tag} loading dataset {}", cfg.dataset.name));
+                let ds = build(&DATASETS, &cfg.dataset, "dataset", cfg, base)?;
+                let s = Arc::new(ds.load()?);
+                for (name, split) in [
+                    ("train", &s.train),
+                    ("validation", &s.val),
+                    ("test", &s.test),
+                ] {
+                    if split.is_empty() {
+                        return Err(PluginError::input(
+                            &cfg.dataset.name,
+                            None,
+                            format!("the {name} split is empty"),
+                        )
+                        .into());
+                    }
+                    split.validate().map_err(|e| {
+                        bad_output(&format!("dataset {} ({name} split)", cfg.dataset.name), e)
+                    })?;
+                }
+                sp.finish();
+                data_cache.insert(data_key, s.clone());
+                s
+            }
+        };
+
+        let mut model = build(&MODELS, &cfg.model, "model", cfg, base)?;
+        let sp = progress.spinner(format!("{tag} training {}", cfg.model.name));
+        model.fit(&splits.train, &splits.val)?;
+        let mut est = build(&ESTIMATORS, &cfg.estimator, "estimator", cfg, base)?;
+        est.fit(&splits.train, model.as_ref())?;
+        sp.finish();
+
+        let sp = progress.spinner(format!("{tag} inference on validation and test streams"));
+        let mname = format!("model {}", cfg.model.name);
+        let mut val = Stream {
+            preds: predict(model.as_ref(), &mname, &splits.val)?,
+            data: splits.val.clone(),
+            sigma: None,
+        };
+        let mut test = Stream {
+            preds: predict(model.as_ref(), &mname, &splits.test)?,
+            data: splits.test.clone(),
+            sigma: None,
+        };
+        let (sv, st) = sigmas(
+            est.as_mut(),
+            &format!("estimator {}", cfg.estimator.name),
+            &val,
+            &test,
+        )?;
+        val.sigma = sv;
+        test.sigma = st;
+        let sq_res = metrics::top_mode_sq_residuals(&test.data, &test.preds);
+        sp.finish();
+        let group = Group {
+            info: Arc::new(splits.info.clone()),
+            val,
+            test,
+            sq_res,
+        };
+
+        let mut acc_cache: Vec<(Vec<usize>, StepAccuracy)> = Vec::new();
+        let mut score_cache: Vec<(cuqds_contract::PluginSpec, Vec<f64>, Vec<f64>)> = Vec::new();
+        for cell in cells {
+            let c = &cell.config;
+            if !acc_cache.iter().any(|(k, _)| *k == c.metrics.ks) {
+                acc_cache.push((
+                    c.metrics.ks.clone(),
+                    metrics::accuracy(&group.test.data, &group.test.preds, &c.metrics.ks),
+                ));
+            }
+            let acc = &acc_cache
+                .iter()
+                .find(|(k, _)| *k == c.metrics.ks)
+                .unwrap()
+                .1;
+            let mut m = metrics::accuracy_metrics(acc, c.metrics.miss_threshold);
+            let (mut ns, mut thresholds, mut test_scores) = (None, None, None);
+            if let (Some(sval), Some(stest)) = (&group.val.sigma, &group.test.sigma) {
+                if !score_cache.iter().any(|(s, _, _)| *s == c.score) {
+                    let score = build(&SCORES, &c.score, "score", c, base)?;
+                    score_cache.push((
+                        c.score.clone(),
+                        scores(score.as_ref(), &group.val, sval),
+                        scores(score.as_ref(), &group.test, stest),
+                    ));
+                }
+                let (_, vs, ts) = score_cache.iter().find(|(s, _, _)| *s == c.score).unwrap();
+                let mut cal = build(&CALIBRATORS, &c.calibrator, "calibrator", c, base)?;
+                let mut q = Vec::with_capacity(vs.len().max(ts.len()));
+                cal.run(vs, &mut q);
+                cal.start_test();
+                q.clear();
+                let t0 = Instant::now();
+                cal.run(ts, &mut q);
+                ns = Some(t0.elapsed().as_nanos() as f64 / ts.len().max(1) as f64);
+                if let Some(bad) = q.iter().position(|v| v.is_nan()) {
+                    return Err(bad_output(
+                        &format!("calibrator {}", c.calibrator.name),
+                        format!("a NaN threshold at test step {bad}"),
+                    ));
+                }
+                m.extend(metrics::calibration_metrics(&metrics::CalibrationInput {
+                    alpha: c.alpha,
+                    scores: ts,
+                    thresholds: &q,
+                    sigma: stest,
+                    sq_res: &group.sq_res,
+                    pred_len: group.test.data.pred_len,
+                }));
+                thresholds = Some(q);
+                test_scores = Some(ts.as_slice());
+            }
+            let result = CellResult {
+                cell: (*cell).clone(),
+                metrics: m,
+                ns_per_step: ns,
+                info: group.info.clone(),
+            };
+            sink.cell_done(
+                &result,
+                StepColumns {
+                    data: &group.test.data,
+                    sigma: group.test.sigma.as_ref(),
+                    thresholds: thresholds.as_deref(),
+                    scores: test_scores,
+                    accuracy: acc,
+                },
+            )?;
+            results.push(result);
+            cells_bar.inc(1);
+        }
+    }
+    cells_bar.finish();
+    Ok(results)
+}
