@@ -78,12 +78,28 @@ impl Calibrator for PControl {
     fn update(&mut self, score: f64) {
         self.step(score);
     }
+    /// Same arithmetic as [`PControl::step`], bit for bit, arranged for speed: both
+    /// candidate means E/n and (E+1)/n are computed from the previous error count, so
+    /// the division no longer waits for this step's comparison with q (the loop-carried
+    /// dependency is then compare → select → multiply-add).
     fn run(&mut self, scores: &[f64], thresholds: &mut Vec<f64>) {
         thresholds.reserve(scores.len());
+        let (alpha, beta) = (self.alpha, self.beta);
+        let (mut q, mut errors, mut steps, mut max) = (self.q, self.errors, self.steps, self.max_score);
         for &s in scores {
-            thresholds.push(self.q);
-            self.step(s);
+            thresholds.push(q);
+            steps += 1;
+            let (e, n) = (errors as f64, steps as f64);
+            let (m0, m1) = (e / n, (e + 1.0) / n);
+            if s.is_finite() && s > max {
+                max = s;
+            }
+            let eta = beta * max.max(0.0);
+            let miss = cuqds_contract::is_miss(s, q);
+            errors += miss as u64;
+            q += eta * (if miss { m1 } else { m0 } - alpha);
         }
+        (self.q, self.errors, self.steps, self.max_score) = (q, errors, steps, max);
     }
     fn clone_box(&self) -> Box<dyn Calibrator> {
         Box::new(self.clone())

@@ -1,0 +1,200 @@
+//! Integration tests of the harness: configuration errors, the CLI end to end on small
+//! synthetic data, determinism, and the libtorch setup.
+use cuqds::config;
+use cuqds::plugins::{CALIBRATORS, DATASETS, ESTIMATORS, MODELS, SCORES};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn problems(yaml: &str) -> Vec<String> {
+    match config::parse(yaml, "t", Path::new(".")) {
+        Ok(_) => Vec::new(),
+        Err(p) => p.0.iter().map(|p| p.to_string()).collect(),
+    }
+}
+
+const OK_BASE: &str = "model: {name: constant_velocity}\n";
+
+#[test]
+fn bad_configs_give_exact_messages() {
+    let calibrators = CALIBRATORS.names().collect::<Vec<_>>().join(", ");
+    let cases: Vec<(String, String)> = vec![
+        (
+            format!("{OK_BASE}modle: {{name: constant_velocity}}\n"),
+            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, score, calibrator, train, metrics, output, matrix (did you mean `model`?)".into(),
+        ),
+        (
+            format!("{OK_BASE}calibrator: {{name: p_contrl}}\n"),
+            format!("calibrator.name: unknown calibrator `p_contrl`; known: {calibrators} (did you mean `p_control`?)"),
+        ),
+        (
+            format!("{OK_BASE}calibrator: {{name: p_control, params: {{beta: abc}}}}\n"),
+            "calibrator.params.beta: invalid type: string \"abc\", expected f64".into(),
+        ),
+        (
+            format!("{OK_BASE}calibrator: {{name: p_control, params: {{beta: -1}}}}\n"),
+            "calibrator.params.beta: expected a finite number > 0, got -1".into(),
+        ),
+        (
+            format!("{OK_BASE}calibrator: {{name: p_control, params: {{betta: 1}}}}\n"),
+            "calibrator.params.betta: unknown parameter `betta`; known: beta, q0 (did you mean `beta`?)".into(),
+        ),
+        (format!("{OK_BASE}alpha: 1.5\n"), "alpha: expected a number in (0, 1), found 1.5".into()),
+        (
+            format!("{OK_BASE}matrix:\n  calibrator: []\n"),
+            "matrix.calibrator: an axis must list at least one value".into(),
+        ),
+        (
+            format!("{OK_BASE}matrix:\n  calibrator: [none, {{name: splitcp}}]\n"),
+            format!("matrix.calibrator[1].name: unknown calibrator `splitcp`; known: {calibrators} (did you mean `split_cp`?)"),
+        ),
+        (
+            format!("{OK_BASE}train: {{epochs: many}}\n"),
+            "train.epochs: invalid type: string \"many\", expected usize".into(),
+        ),
+        ("dataset: synthetic\n".into(), "model: missing: expected `{ name: ..., params: {...} }`".into()),
+    ];
+    for (yaml, want) in cases {
+        let got = problems(&yaml);
+        assert_eq!(got, vec![want.clone()], "config:\n{yaml}");
+    }
+}
+
+#[test]
+fn every_problem_of_a_file_is_reported_at_once() {
+    let got = problems("modle: 1\nalpha: 0\nmodel: {name: nope}\ncalibrator: {name: p_control, params: {beta: x}}\nmatrix: {seed: []}\n");
+    assert_eq!(got.len(), 5, "{got:#?}");
+}
+
+#[test]
+fn registry_names_are_unique_across_each_family() {
+    fn unique<T: ?Sized>(r: &cuqds::contract::Registry<T>) {
+        let mut names: Vec<_> = r.names().collect();
+        let n = names.len();
+        names.sort();
+        names.dedup();
+        assert_eq!(n, names.len(), "duplicate {} names", r.family);
+        assert!(n > 0);
+    }
+    unique(&DATASETS);
+    unique(&MODELS);
+    unique(&ESTIMATORS);
+    unique(&SCORES);
+    unique(&CALIBRATORS);
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn every_shipped_config_validates() {
+    let mut n = 0;
+    for entry in std::fs::read_dir(repo().join("configs")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "yaml" || e == "yml") {
+            if let Err(e) = config::load(&path) {
+                panic!("{e}");
+            }
+            n += 1;
+        }
+    }
+    assert!(n >= 1);
+}
+
+#[test]
+fn libtorch_runs_a_tensor_op() {
+    assert_eq!(cuqds::torch::smoke_sum(10), 55.0);
+}
+
+fn cuqds(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_cuqds")).args(args).output().expect("run cuqds")
+}
+
+const TINY: &str = "\
+name: tiny
+seed: 3
+alpha: 0.1
+dataset:
+  name: synthetic
+  params: {train: 200, val: 300, test: 500, shift: [{kind: abrupt, at: 0.5, factor: 3}]}
+model: {name: constant_velocity, params: {modes: 3}}
+estimator: {name: constant}
+matrix:
+  calibrator: [none, split_cp, {name: p_control, params: {beta: 0.05}}]
+";
+
+fn run_tiny(dir: &Path) -> PathBuf {
+    let cfg = dir.join("tiny.yaml");
+    std::fs::write(&cfg, TINY).unwrap();
+    let out = dir.join("out");
+    let o = cuqds(&["run", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("| cr "), "tables printed");
+    out
+}
+
+#[test]
+fn end_to_end_run_writes_consistent_outputs() {
+    use arrow::array::{Array, BooleanArray};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let tmp = tempfile::tempdir().unwrap();
+    let out = run_tiny(tmp.path());
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let cells = summary.as_array().unwrap();
+    assert_eq!(cells.len(), 3);
+    for f in ["config.yaml", "summary.parquet", "tables.md", "timings.json"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    for cell in cells {
+        let id = cell["cell"].as_str().unwrap();
+        let file = std::fs::File::open(out.join("cells").join(id).join("steps.parquet")).unwrap();
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
+        let kv = builder.metadata().file_metadata().key_value_metadata().unwrap().clone();
+        assert!(kv.iter().any(|k| k.key == "cuqds.config" && k.value.as_deref().unwrap_or("").contains("calibrator")));
+        let schema = builder.schema().clone();
+        let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+        for col in ["step", "sample_id", "scene", "timestamp", "sigma", "q", "score", "covered", "half_width", "min_ade_1", "min_fde_6"] {
+            assert!(names.contains(&col), "missing column {col} in {names:?}");
+        }
+        let (mut rows, mut covered) = (0usize, 0usize);
+        for batch in builder.build().unwrap() {
+            let batch = batch.unwrap();
+            rows += batch.num_rows();
+            let c = batch.column_by_name("covered").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap();
+            assert_eq!(c.null_count(), 0);
+            covered += c.true_count();
+        }
+        assert_eq!(rows, 500, "one row per test step");
+        let cr = cell["metrics"]["cr"].as_f64().unwrap();
+        assert!((cr - covered as f64 / rows as f64).abs() < 1e-12, "cr {cr} vs covered column");
+    }
+    // P-control reacts to the threefold jump; split CP's fixed threshold does not.
+    let cr = |i: usize, k: &str| cells[i]["metrics"][k].as_f64().unwrap();
+    assert!(cr(2, "cr_q4") > cr(1, "cr_q4"), "p_control recovers after the shift better than split_cp");
+}
+
+#[test]
+fn same_config_and_seed_give_identical_summary() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let sa = std::fs::read(run_tiny(a.path()).join("summary.json")).unwrap();
+    let sb = std::fs::read(run_tiny(b.path()).join("summary.json")).unwrap();
+    assert_eq!(sa, sb);
+}
+
+#[test]
+fn cli_exit_codes_and_messages() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.yaml");
+    std::fs::write(&bad, "model: {name: constant_velocity}\nalpha: 2\n").unwrap();
+    let o = cuqds(&["validate", bad.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("bad.yaml: 1 problem") && err.contains("alpha: expected a number in (0, 1), found 2"), "{err}");
+    let o = cuqds(&["run", bad.to_str().unwrap(), "-q"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = cuqds(&["validate", repo().join("configs/quickstart.yaml").to_str().unwrap()]);
+    assert!(o.status.success());
+    let o = cuqds(&["plugins"]);
+    let listing = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && listing.contains("p_control") && listing.contains("beta: 0.01"), "{listing}");
+}
