@@ -107,7 +107,10 @@ fn libtorch_runs_a_tensor_op() {
 }
 
 fn cuqds(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_cuqds")).args(args).output().expect("run cuqds")
+    Command::new(env!("CARGO_BIN_EXE_cuqds"))
+        .args(args)
+        .output()
+        .expect("run cuqds")
 }
 
 const TINY: &str = "\
@@ -127,9 +130,18 @@ fn run_tiny(dir: &Path) -> PathBuf {
     let cfg = dir.join("tiny.yaml");
     std::fs::write(&cfg, TINY).unwrap();
     let out = dir.join("out");
-    let o = cuqds(&["run", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"]);
+    let o = cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("| cr "), "tables printed");
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("| cr "),
+        "tables printed"
+    );
     out
 }
 
@@ -139,38 +151,75 @@ fn end_to_end_run_writes_consistent_outputs() {
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let tmp = tempfile::tempdir().unwrap();
     let out = run_tiny(tmp.path());
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let cells = summary.as_array().unwrap();
     assert_eq!(cells.len(), 3);
-    for f in ["config.yaml", "summary.parquet", "tables.md", "timings.json"] {
+    for f in [
+        "config.yaml",
+        "summary.parquet",
+        "tables.md",
+        "timings.json",
+    ] {
         assert!(out.join(f).exists(), "{f}");
     }
     for cell in cells {
         let id = cell["cell"].as_str().unwrap();
         let file = std::fs::File::open(out.join("cells").join(id).join("steps.parquet")).unwrap();
         let builder = ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
-        let kv = builder.metadata().file_metadata().key_value_metadata().unwrap().clone();
-        assert!(kv.iter().any(|k| k.key == "cuqds.config" && k.value.as_deref().unwrap_or("").contains("calibrator")));
+        let kv = builder
+            .metadata()
+            .file_metadata()
+            .key_value_metadata()
+            .unwrap()
+            .clone();
+        assert!(kv
+            .iter()
+            .any(|k| k.key == "cuqds.config"
+                && k.value.as_deref().unwrap_or("").contains("calibrator")));
         let schema = builder.schema().clone();
         let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
-        for col in ["step", "sample_id", "scene", "timestamp", "sigma", "q", "score", "covered", "half_width", "min_ade_1", "min_fde_6"] {
+        for col in [
+            "step",
+            "sample_id",
+            "scene",
+            "timestamp",
+            "sigma",
+            "q",
+            "score",
+            "covered",
+            "half_width",
+            "min_ade_1",
+            "min_fde_6",
+        ] {
             assert!(names.contains(&col), "missing column {col} in {names:?}");
         }
         let (mut rows, mut covered) = (0usize, 0usize);
         for batch in builder.build().unwrap() {
             let batch = batch.unwrap();
             rows += batch.num_rows();
-            let c = batch.column_by_name("covered").unwrap().as_any().downcast_ref::<BooleanArray>().unwrap();
+            let c = batch
+                .column_by_name("covered")
+                .unwrap()
+                .as_any()
+                .downcast_ref::<BooleanArray>()
+                .unwrap();
             assert_eq!(c.null_count(), 0);
             covered += c.true_count();
         }
         assert_eq!(rows, 500, "one row per test step");
         let cr = cell["metrics"]["cr"].as_f64().unwrap();
-        assert!((cr - covered as f64 / rows as f64).abs() < 1e-12, "cr {cr} vs covered column");
+        assert!(
+            (cr - covered as f64 / rows as f64).abs() < 1e-12,
+            "cr {cr} vs covered column"
+        );
     }
     // P-control reacts to the threefold jump; split CP's fixed threshold does not.
     let cr = |i: usize, k: &str| cells[i]["metrics"][k].as_f64().unwrap();
-    assert!(cr(2, "cr_q4") > cr(1, "cr_q4"), "p_control recovers after the shift better than split_cp");
+    assert!(
+        cr(2, "cr_q4") > cr(1, "cr_q4"),
+        "p_control recovers after the shift better than split_cp"
+    );
 }
 
 #[test]
@@ -189,12 +238,22 @@ fn cli_exit_codes_and_messages() {
     let o = cuqds(&["validate", bad.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("bad.yaml: 1 problem") && err.contains("alpha: expected a number in (0, 1), found 2"), "{err}");
+    assert!(
+        err.contains("bad.yaml: 1 problem")
+            && err.contains("alpha: expected a number in (0, 1), found 2"),
+        "{err}"
+    );
     let o = cuqds(&["run", bad.to_str().unwrap(), "-q"]);
     assert_eq!(o.status.code(), Some(2));
-    let o = cuqds(&["validate", repo().join("configs/quickstart.yaml").to_str().unwrap()]);
+    let o = cuqds(&[
+        "validate",
+        repo().join("configs/quickstart.yaml").to_str().unwrap(),
+    ]);
     assert!(o.status.success());
     let o = cuqds(&["plugins"]);
     let listing = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && listing.contains("p_control") && listing.contains("beta: 0.01"), "{listing}");
+    assert!(
+        o.status.success() && listing.contains("p_control") && listing.contains("beta: 0.01"),
+        "{listing}"
+    );
 }

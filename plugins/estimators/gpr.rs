@@ -1,0 +1,648 @@
+//! `gpr`: the CUQDS Gaussian-process uncertainty estimator (paper section "Gaussian
+//! Process Regression Module"; SPEC §5).
+//!
+//! * Kernel k(x, x') = l1² exp(−‖x − x'‖² / (2 l2²)) on flattened, standardised
+//!   histories; l1, l2, sigma_eps are kept positive as softplus(raw) + floor.
+//! * Inducing variables: PCA of the standardised training histories — the (L·D)×(L·D)
+//!   covariance, never an N×N matrix — v_i = sqrt(λ_i) u_i for the top M eigenpairs
+//!   (M ≤ L·D), or k-means centroids (`inducing: kmeans`, any M).
+//! * Training loss (the paper's L2 as a negative log-likelihood, [`GprKernel::loss`]):
+//!   v_i = mean_j k(x_i, v_j) + sigma_eps², L2 = mean_i [e_i·e_i/(2 v_i) +
+//!   (JD/2) log v_i + (JD/2) log 2π]. The residual e enters as a tensor, so in joint training its
+//!   gradient reaches the base model. Without joint training, `fit` minimises L2 over
+//!   the kernel parameters alone, on the fixed base model's training residuals.
+//! * Test-time variance: sigma² = k(x,x) − K_xM [K_MM + sigma_eps² I]⁻¹ K_Mx via an f64
+//!   Cholesky factor, cached until the parameters change; retried with growing jitter
+//!   if it fails; clamped at `variance_floor`; `predictive_noise` adds sigma_eps².
+//! * `per_step`: separate (l1, sigma_eps) per future step, giving sigma_j.
+use cuqds_contract::{
+    defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
+};
+use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+pub const PLUGIN: Plugin<dyn Estimator> = Plugin {
+    summary: "CUQDS Gaussian process regression: RBF kernel, PCA inducing variables, f64 Cholesky variance",
+    defaults: defaults::<Params>,
+    build: |raw, ctx| {
+        let p: Params = ctx.params(raw)?;
+        let mut c = ctx.checker();
+        c.at_least("inducing_points", p.inducing_points, 1);
+        c.positive("variance_floor", p.variance_floor);
+        c.positive("param_floor", p.param_floor);
+        c.positive("std_eps", p.std_eps);
+        c.positive("fit_lr", p.fit_lr);
+        c.at_least("fit_batch", p.fit_batch, 1);
+        c.at_least("fit_samples", p.fit_samples, 2);
+        c.finish()?;
+        Ok(Box::new(Gpr::new(p, ctx.seed)))
+    },
+};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Inducing {
+    Pca,
+    Kmeans,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Standardise {
+    /// Each history by its own mean and std along time, per coordinate (the paper's).
+    PerSample,
+    /// Each flattened feature by the training set's mean and std.
+    Global,
+    None,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    pub inducing: Inducing,
+    /// M, the number of inducing variables (≤ L·D for `pca`).
+    pub inducing_points: usize,
+    pub standardise: Standardise,
+    /// Added to the std in standardisation (metres).
+    pub std_eps: f64,
+    /// Add sigma_eps² to the test-time variance.
+    pub predictive_noise: bool,
+    /// One (l1, sigma_eps) per future step: sigma_j.
+    pub per_step: bool,
+    /// Lower clamp of the test-time variance.
+    pub variance_floor: f64,
+    /// Floor added after softplus to l1, l2 and sigma_eps.
+    pub param_floor: f64,
+    /// Optimiser steps on the kernel parameters when not trained jointly (0 = keep the
+    /// data-driven initialisation).
+    pub fit_steps: usize,
+    pub fit_lr: f64,
+    pub fit_batch: usize,
+    /// Training samples used for PCA / k-means, initialisation and fitting (a
+    /// deterministic subsample when the split is larger).
+    pub fit_samples: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            inducing: Inducing::Pca,
+            inducing_points: 32,
+            standardise: Standardise::PerSample,
+            std_eps: 1e-3,
+            predictive_noise: false,
+            per_step: false,
+            variance_floor: 1e-9,
+            param_floor: 1e-4,
+            fit_steps: 300,
+            fit_lr: 0.05,
+            fit_batch: 1024,
+            fit_samples: 20_000,
+        }
+    }
+}
+
+const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+fn f64s(t: &Tensor) -> Vec<f64> {
+    Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).unwrap_or_default()
+}
+
+/// softplus⁻¹(v − floor): the raw value whose positive transform is v.
+fn inv_positive(v: f64, floor: f64) -> f64 {
+    let y = (v - floor).max(1e-12);
+    // log(exp(y) − 1), stable for large y.
+    if y > 30.0 {
+        y
+    } else {
+        y.exp_m1().ln()
+    }
+}
+
+/// Standardise flattened histories `[N, L·D]` (module docs: `standardise`).
+pub fn standardise(hist: &[f64], n: usize, l: usize, mode: Standardise, eps: f64, global: Option<&(Vec<f64>, Vec<f64>)>) -> Vec<f64> {
+    let f = l * D;
+    let mut out = hist.to_vec();
+    match mode {
+        Standardise::None => {}
+        Standardise::Global => {
+            if let Some((mean, std)) = global {
+                for row in out.chunks_exact_mut(f) {
+                    for (k, v) in row.iter_mut().enumerate() {
+                        *v = (*v - mean[k]) / (std[k] + eps);
+                    }
+                }
+            }
+        }
+        Standardise::PerSample => {
+            for row in out.chunks_exact_mut(f).take(n) {
+                for d in 0..D {
+                    let mean = (0..l).map(|t| row[t * D + d]).sum::<f64>() / l as f64;
+                    let var = (0..l).map(|t| (row[t * D + d] - mean).powi(2)).sum::<f64>() / l as f64;
+                    let s = var.sqrt() + eps;
+                    for t in 0..l {
+                        // A constant coordinate (s = 0 only when eps = 0) maps to 0, not NaN.
+                        row[t * D + d] = if s > 0.0 { (row[t * D + d] - mean) / s } else { 0.0 };
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Feature means and stds over rows (for `standardise: global`).
+fn column_stats(x: &[f64], f: usize) -> (Vec<f64>, Vec<f64>) {
+    let n = (x.len() / f).max(1) as f64;
+    let mut mean = vec![0.0; f];
+    for row in x.chunks_exact(f) {
+        for (m, v) in mean.iter_mut().zip(row) {
+            *m += v / n;
+        }
+    }
+    let mut var = vec![0.0; f];
+    for row in x.chunks_exact(f) {
+        for k in 0..f {
+            var[k] += (row[k] - mean[k]).powi(2) / n;
+        }
+    }
+    (mean, var.into_iter().map(f64::sqrt).collect())
+}
+
+/// PCA inducing variables from the (F×F) covariance: v_i = sqrt(λ_i) u_i, top `m`.
+pub fn pca_inducing(x: &Tensor, m: usize) -> Tensor {
+    let n = x.size()[0].max(1) as f64;
+    let xc = x - x.mean_dim(0, true, Kind::Double);
+    let cov = xc.transpose(0, 1).matmul(&xc) / n;
+    let (evals, evecs) = cov.linalg_eigh("L");
+    // eigh sorts ascending: take the last m, largest first.
+    let f = evals.size()[0];
+    let idx = Tensor::arange_start_step(f - 1, f - 1 - m as i64, -1, (Kind::Int64, Device::Cpu));
+    let lam = evals.index_select(0, &idx).clamp_min(0.0).sqrt();
+    let u = evecs.index_select(1, &idx); // [F, m]
+    (u * lam.unsqueeze(0)).transpose(0, 1).contiguous()
+}
+
+/// k-means++ initialisation and Lloyd iterations, deterministic for `seed`.
+pub fn kmeans_inducing(x: &[f64], f: usize, m: usize, seed: u64, iters: usize) -> Vec<f64> {
+    use rand::{Rng, SeedableRng};
+    let n = x.len() / f;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b6d_6561_6e73);
+    let row = |i: usize| &x[i * f..(i + 1) * f];
+    let d2 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>();
+    let mut centres: Vec<f64> = row(rng.random_range(0..n)).to_vec();
+    let mut best: Vec<f64> = (0..n).map(|i| d2(row(i), &centres[..f])).collect();
+    while centres.len() / f < m {
+        let total: f64 = best.iter().sum();
+        let pick = if total > 0.0 {
+            let mut u = rng.random::<f64>() * total;
+            best.iter().position(|&b| {
+                u -= b;
+                u <= 0.0
+            })
+            .unwrap_or(n - 1)
+        } else {
+            rng.random_range(0..n)
+        };
+        let c = row(pick).to_vec();
+        for (i, b) in best.iter_mut().enumerate() {
+            *b = b.min(d2(row(i), &c));
+        }
+        centres.extend(c);
+    }
+    for _ in 0..iters {
+        let mut sums = vec![0.0; m * f];
+        let mut counts = vec![0usize; m];
+        for i in 0..n {
+            let (k, _) = (0..m)
+                .map(|k| (k, d2(row(i), &centres[k * f..(k + 1) * f])))
+                .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
+            counts[k] += 1;
+            for (s, v) in sums[k * f..(k + 1) * f].iter_mut().zip(row(i)) {
+                *s += v;
+            }
+        }
+        for k in 0..m {
+            if counts[k] > 0 {
+                for j in 0..f {
+                    centres[k * f + j] = sums[k * f + j] / counts[k] as f64;
+                }
+            }
+        }
+    }
+    centres
+}
+
+/// Squared distances `[N, M]` between rows of x `[N, F]` and v `[M, F]` (f64, ≥ 0).
+fn sq_dist(x: &Tensor, v: &Tensor) -> Tensor {
+    let xx = x.square().sum_dim_intlist(1, true, Kind::Double);
+    let vv = v.square().sum_dim_intlist(1, true, Kind::Double).transpose(0, 1);
+    (xx + vv - x.matmul(&v.transpose(0, 1)) * 2.0).clamp_min(0.0)
+}
+
+/// Lower Cholesky factor of the SPD batch `a` `[P, M, M]`, adding growing jitter on
+/// failure (1e-10 up to 1e-2 of the mean diagonal).
+pub fn robust_cholesky(a: &Tensor) -> PluginResult<Tensor> {
+    let m = a.size()[a.dim() - 1];
+    let eye = Tensor::eye(m, (Kind::Double, a.device()));
+    let scale = a.diagonal(0, -2, -1).mean(Kind::Double).double_value(&[]).abs().max(1e-300);
+    let mut jitter = 0.0;
+    loop {
+        let (l, info) = (a + &eye * jitter).linalg_cholesky_ex(false, false);
+        let ok = info.abs().sum(Kind::Int64).int64_value(&[]) == 0 && l.isfinite().all().int64_value(&[]) == 1;
+        if ok {
+            return Ok(l);
+        }
+        jitter = if jitter == 0.0 { 1e-10 * scale } else { jitter * 10.0 };
+        if jitter > 1e-2 * scale {
+            return Err(PluginError::runtime(
+                "gpr: K_MM + sigma_eps² I is not positive definite even with jitter 1e-2·mean(diag)",
+            ));
+        }
+    }
+}
+
+/// GP posterior variance `[N, P]` (module docs), for explicit parameters: used by
+/// the estimator (through its cache) and by the property tests.
+pub fn gp_variance(x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor, floor: f64) -> PluginResult<Tensor> {
+    let chol = factor(v, l1, l2, eps)?;
+    Ok(variance_with(&chol, x, v, l1, l2, floor))
+}
+
+/// Cholesky factors `[P, M, M]` of l1_p² R + eps_p² I, R = exp(−‖v_i − v_j‖²/(2 l2²)).
+fn factor(v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor) -> PluginResult<Tensor> {
+    let _g = tch::no_grad_guard();
+    let m = v.size()[0];
+    let r = (sq_dist(v, v) / (-2.0 * l2 * l2)).exp();
+    let eye = Tensor::eye(m, (Kind::Double, v.device()));
+    let a = r.unsqueeze(0) * l1.square().view([-1, 1, 1]) + eye.unsqueeze(0) * eps.square().view([-1, 1, 1]);
+    robust_cholesky(&a)
+}
+
+fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, floor: f64) -> Tensor {
+    let _g = tch::no_grad_guard();
+    let r = (sq_dist(x, v) / (-2.0 * l2 * l2)).exp(); // [N, M]
+    let l1sq = l1.square().view([-1, 1, 1]); // [P,1,1]
+    let k_mx = r.transpose(0, 1).unsqueeze(0) * &l1sq; // [P, M, N]
+    let w = chol.linalg_solve_triangular(&k_mx, false, true, false); // L w = K_Mx
+    let var = l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double); // [P, N]
+    var.clamp_min(floor).transpose(0, 1).contiguous()
+}
+
+/// The learnable kernel and its inducing variables.
+pub struct GprKernel {
+    pub vs: nn::VarStore,
+    raw_l1: Tensor,
+    raw_l2: Tensor,
+    raw_eps: Tensor,
+    pub inducing: Tensor,
+    floor: f64,
+}
+
+impl GprKernel {
+    pub fn l1(&self) -> Tensor {
+        self.raw_l1.softplus() + self.floor
+    }
+    pub fn l2(&self) -> Tensor {
+        self.raw_l2.softplus() + self.floor
+    }
+    pub fn eps(&self) -> Tensor {
+        self.raw_eps.softplus() + self.floor
+    }
+
+    /// The paper's L2 as an NLL: `x` `[B, F]` standardised inputs, `e` `[B, J, 2]`
+    /// residuals (may carry the base model's gradient). Per-step parameters give a
+    /// separate variance per future step.
+    pub fn loss(&self, x: &Tensor, e: &Tensor) -> Tensor {
+        let e = e.to_kind(Kind::Double);
+        let l2 = self.l2();
+        let r = (sq_dist(x, &self.inducing) / (l2.square() * -2.0)).exp().mean_dim(1, false, Kind::Double); // [B]
+        let (l1, eps) = (self.l1(), self.eps());
+        let p = l1.size()[0];
+        // v [B, P]: mean_j k(x_i, v_j) + eps².
+        let v = r.unsqueeze(1) * l1.square().unsqueeze(0) + eps.square().unsqueeze(0);
+        let sq = e.square().sum_dim_intlist(2, false, Kind::Double); // [B, J]
+        let j = sq.size()[1];
+        let (sq, per) = if p == 1 {
+            (sq.sum_dim_intlist(1, true, Kind::Double), (j * D as i64) as f64)
+        } else {
+            (sq, D as f64)
+        };
+        let nll = &sq / (&v * 2.0) + v.log() * (per / 2.0) + per / 2.0 * LN_2PI;
+        nll.sum_dim_intlist(1, false, Kind::Double).mean(Kind::Double)
+    }
+
+    fn values(&self) -> Vec<f64> {
+        let mut v = f64s(&self.raw_l1);
+        v.extend(f64s(&self.raw_l2));
+        v.extend(f64s(&self.raw_eps));
+        v
+    }
+}
+
+pub struct Gpr {
+    p: Params,
+    seed: u64,
+    kernel: Option<GprKernel>,
+    global: Option<(Vec<f64>, Vec<f64>)>,
+    /// (parameter values the factor was computed for, factor).
+    cache: RefCell<Option<(Vec<f64>, Tensor)>>,
+}
+
+impl Gpr {
+    pub fn new(p: Params, seed: u64) -> Self {
+        Self {
+            p,
+            seed,
+            kernel: None,
+            global: None,
+            cache: RefCell::new(None),
+        }
+    }
+
+    pub fn kernel(&self) -> Option<&GprKernel> {
+        self.kernel.as_ref()
+    }
+
+    /// Standardised flattened inputs of `data` as a `[N, L·D]` f64 tensor.
+    pub fn inputs(&self, data: &Trajectories) -> Tensor {
+        let x = standardise(&data.history, data.len(), data.obs_len, self.p.standardise, self.p.std_eps, self.global.as_ref());
+        Tensor::from_slice(&x).view([data.len() as i64, (data.obs_len * D) as i64])
+    }
+
+    /// Inducing variables, data-driven initial parameters, and the kernel's var store,
+    /// from training inputs and residuals of the base model.
+    pub fn prepare(&mut self, train: &Trajectories, residuals: &[f64]) -> PluginResult<()> {
+        let (l, j) = (train.obs_len, train.pred_len);
+        let f = l * D;
+        // Deterministic evenly spaced subsample keeps PCA and fitting bounded.
+        let n_all = train.len();
+        let n = n_all.min(self.p.fit_samples);
+        let idx: Vec<usize> = (0..n).map(|k| k * n_all / n).collect();
+        let sub = train.select(&idx);
+        let res: Vec<f64> = idx.iter().flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied()).collect();
+        if self.p.standardise == Standardise::Global {
+            self.global = Some(column_stats(&sub.history, f));
+        }
+        let x = self.inputs(&sub);
+        let m = self.p.inducing_points;
+        let inducing = match self.p.inducing {
+            Inducing::Pca => {
+                if m > f {
+                    return Err(PluginError::Config(cuqds_contract::Problems::one(
+                        "estimator.params.inducing_points",
+                        format!("expected at most L·D = {f} for `inducing: pca`, got {m}"),
+                    )));
+                }
+                pca_inducing(&x, m)
+            }
+            Inducing::Kmeans => {
+                let c = kmeans_inducing(&f64s(&x), f, m, self.seed, 20);
+                Tensor::from_slice(&c).view([m as i64, f as i64])
+            }
+        };
+        // l2: median distance between standardised inputs (random pairs).
+        let pairs = 2000.min(n * (n - 1) / 2).max(1);
+        let a = Tensor::from_slice(&(0..pairs).map(|k| ((k * 7919) % n) as i64).collect::<Vec<_>>());
+        let b = Tensor::from_slice(&(0..pairs).map(|k| ((k * 104_729 + 1) % n) as i64).collect::<Vec<_>>());
+        let dist = (x.index_select(0, &a) - x.index_select(0, &b)).square().sum_dim_intlist(1, false, Kind::Double).sqrt();
+        let l2 = dist.median().double_value(&[]).max(1e-3);
+        // l1, eps: split the residual variance per coordinate 90/10 between kernel and noise.
+        let p = if self.p.per_step { j } else { 1 };
+        let mut var = vec![0.0; p];
+        for r in res.chunks_exact(j * D) {
+            for (step, c) in r.chunks_exact(D).enumerate() {
+                let k = if p == 1 { 0 } else { step };
+                var[k] += (c[0] * c[0] + c[1] * c[1]) / D as f64;
+            }
+        }
+        let per = if p == 1 { (n * j) as f64 } else { n as f64 };
+        let r_mean = (sq_dist(&x, &inducing) / (-2.0 * l2 * l2)).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
+        let floor = self.p.param_floor;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let init = |vals: Vec<f64>| Tensor::from_slice(&vals);
+        let raw_l1 = vs.root().var_copy(
+            "raw_l1",
+            &init(var.iter().map(|v| inv_positive((0.9 * v / per / r_mean).sqrt().max(2.0 * floor), floor)).collect()),
+        );
+        let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(l2, floor)]));
+        let raw_eps = vs.root().var_copy(
+            "raw_eps",
+            &init(var.iter().map(|v| inv_positive((0.1 * v / per).sqrt().max(2.0 * floor), floor)).collect()),
+        );
+        self.kernel = Some(GprKernel {
+            vs,
+            raw_l1,
+            raw_l2,
+            raw_eps,
+            inducing,
+            floor,
+        });
+        self.cache.replace(None);
+        Ok(())
+    }
+
+    /// Minimise L2 over the kernel parameters alone (base model fixed).
+    fn optimise(&mut self, train: &Trajectories, residuals: &[f64]) -> PluginResult<()> {
+        let Some(k) = &self.kernel else { return Ok(()) };
+        if self.p.fit_steps == 0 {
+            return Ok(());
+        }
+        let n_all = train.len();
+        let n = n_all.min(self.p.fit_samples);
+        let idx: Vec<usize> = (0..n).map(|i| i * n_all / n).collect();
+        let sub = train.select(&idx);
+        let x = self.inputs(&sub);
+        let (j, b) = (train.pred_len, self.p.fit_batch.min(n));
+        let res: Vec<f64> = idx.iter().flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied()).collect();
+        let e = Tensor::from_slice(&res).view([n as i64, j as i64, D as i64]);
+        let mut opt = nn::Adam::default().build(&k.vs, self.p.fit_lr)?;
+        let mut start = 0usize;
+        for _ in 0..self.p.fit_steps {
+            // Sequential minibatches over the fixed subsample: deterministic.
+            let ids = Tensor::from_slice(&(0..b).map(|t| ((start + t) % n) as i64).collect::<Vec<_>>());
+            start = (start + b) % n;
+            let loss = k.loss(&x.index_select(0, &ids), &e.index_select(0, &ids));
+            opt.backward_step(&loss);
+        }
+        self.cache.replace(None);
+        Ok(())
+    }
+
+    /// sigma² `[N, P]` for standardised inputs, using (and refreshing) the cached factor.
+    pub fn variance(&self, x: &Tensor) -> PluginResult<Tensor> {
+        let k = self
+            .kernel
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("gpr: sigma requested before fit"))?;
+        let _g = tch::no_grad_guard();
+        let (l1, eps) = (k.l1().detach(), k.eps().detach());
+        let l2 = k.l2().double_value(&[0]);
+        let now = k.values();
+        let stale = self.cache.borrow().as_ref().is_none_or(|(vals, _)| *vals != now);
+        if stale {
+            let chol = factor(&k.inducing, &l1, l2, &eps)?;
+            self.cache.replace(Some((now, chol)));
+        }
+        let cache = self.cache.borrow();
+        let chol = &cache.as_ref().expect("factor cached above").1;
+        let var = variance_with(chol, x, &k.inducing, &l1, l2, self.p.variance_floor);
+        Ok(if self.p.predictive_noise {
+            var + eps.square().unsqueeze(0)
+        } else {
+            var
+        })
+    }
+}
+
+/// Top-mode residuals y − f(x), `[N, J, 2]` flat.
+pub fn top_mode_residuals(data: &Trajectories, preds: &Predictions) -> Vec<f64> {
+    let mut out = Vec::with_capacity(data.future.len());
+    for i in 0..data.len() {
+        let m = preds.mode(i, preds.top_mode(i));
+        out.extend(data.future_of(i).iter().zip(m).map(|(y, f)| y - f));
+    }
+    out
+}
+
+impl Estimator for Gpr {
+    fn fit(&mut self, train: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+        let preds = model.predict(train)?;
+        let res = top_mode_residuals(train, &preds);
+        self.prepare(train, &res)?;
+        self.optimise(train, &res)
+    }
+
+    fn sigma(&self, data: &Trajectories, _preds: &Predictions) -> PluginResult<Option<Sigmas>> {
+        let var = self.variance(&self.inputs(data))?;
+        let per = var.size()[1] as usize;
+        Ok(Some(Sigmas {
+            per_sample: per,
+            values: f64s(&var.sqrt()),
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Plain-Rust f64 reference of the test-time variance (tests only).
+    fn reference(x: &[f64], v: &[Vec<f64>], l1: f64, l2: f64, eps: f64) -> f64 {
+        let k = |a: &[f64], b: &[f64]| {
+            l1 * l1 * (-a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>() / (2.0 * l2 * l2)).exp()
+        };
+        let m = v.len();
+        let mut a = vec![vec![0.0; m]; m];
+        for i in 0..m {
+            for j in 0..m {
+                a[i][j] = k(&v[i], &v[j]) + if i == j { eps * eps } else { 0.0 };
+            }
+        }
+        // Cholesky.
+        let mut l = vec![vec![0.0; m]; m];
+        for i in 0..m {
+            for j in 0..=i {
+                let s: f64 = (0..j).map(|t| l[i][t] * l[j][t]).sum();
+                if i == j {
+                    l[i][i] = (a[i][i] - s).max(1e-300).sqrt();
+                } else {
+                    l[i][j] = (a[i][j] - s) / l[j][j];
+                }
+            }
+        }
+        // Forward substitution L w = k_Mx.
+        let kx: Vec<f64> = v.iter().map(|vi| k(x, vi)).collect();
+        let mut w = vec![0.0; m];
+        for i in 0..m {
+            let s: f64 = (0..i).map(|t| l[i][t] * w[t]).sum();
+            w[i] = (kx[i] - s) / l[i][i];
+        }
+        (l1 * l1 - w.iter().map(|x| x * x).sum::<f64>()).max(0.0)
+    }
+
+    fn tensor(rows: &[Vec<f64>]) -> Tensor {
+        let f = rows[0].len() as i64;
+        Tensor::from_slice(&rows.concat()).view([rows.len() as i64, f])
+    }
+
+    fn var1(x: &[f64], v: &[Vec<f64>], l1: f64, l2: f64, eps: f64) -> f64 {
+        gp_variance(&tensor(&[x.to_vec()]), &tensor(v), &Tensor::from_slice(&[l1]), l2, &Tensor::from_slice(&[eps]), 0.0)
+            .unwrap()
+            .double_value(&[0, 0])
+    }
+
+    fn setup() -> impl Strategy<Value = (Vec<f64>, Vec<Vec<f64>>, f64, f64, f64)> {
+        (2usize..6, 1usize..8).prop_flat_map(|(f, m)| {
+            (
+                proptest::collection::vec(-3.0f64..3.0, f),
+                proptest::collection::vec(proptest::collection::vec(-3.0f64..3.0, f), m),
+                0.1f64..3.0,
+                0.3f64..3.0,
+                0.05f64..1.0,
+            )
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, rng_seed: proptest::test_runner::RngSeed::Fixed(7), ..ProptestConfig::default() })]
+
+        #[test]
+        fn variance_is_bounded((x, v, l1, l2, eps) in setup()) {
+            let s = var1(&x, &v, l1, l2, eps);
+            prop_assert!(s >= 0.0 && s <= l1 * l1 * (1.0 + 1e-12), "{s} vs {}", l1 * l1);
+        }
+
+        #[test]
+        fn tch_equals_reference((x, v, l1, l2, eps) in setup()) {
+            let a = var1(&x, &v, l1, l2, eps);
+            let b = reference(&x, &v, l1, l2, eps);
+            prop_assert!((a - b).abs() <= 1e-8 * b.abs().max(1e-12 * l1 * l1) + 1e-14, "{a} vs {b}");
+        }
+
+        #[test]
+        fn adding_an_inducing_variable_never_increases_variance((x, v, l1, l2, eps) in setup(), extra in proptest::collection::vec(-3.0f64..3.0, 6)) {
+            let f = x.len();
+            let mut more = v.clone();
+            more.push(extra[..f].to_vec());
+            prop_assert!(var1(&x, &more, l1, l2, eps) <= var1(&x, &v, l1, l2, eps) + 1e-10 * l1 * l1);
+        }
+
+        #[test]
+        fn order_of_inducing_variables_does_not_matter((x, v, l1, l2, eps) in setup()) {
+            let mut rev = v.clone();
+            rev.reverse();
+            let (a, b) = (var1(&x, &v, l1, l2, eps), var1(&x, &rev, l1, l2, eps));
+            prop_assert!((a - b).abs() <= 1e-9 * l1 * l1, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn rank_deficient_inducing_set_survives() {
+        // The same point three times and a tiny noise: K_MM is singular up to eps².
+        let v = vec![vec![1.0, 2.0], vec![1.0, 2.0], vec![1.0, 2.0], vec![0.0, 0.0]];
+        let s = var1(&[1.0, 2.0], &v, 1.0, 1.0, 1e-9);
+        assert!(s.is_finite() && (0.0..=1.0).contains(&s), "{s}");
+        let with_noise = gp_variance(&tensor(&[vec![1.0, 2.0]]), &tensor(&v), &Tensor::from_slice(&[1.0]), 1.0, &Tensor::from_slice(&[0.0]), 1e-9);
+        assert!(with_noise.is_ok(), "zero noise needs jitter but must not fail");
+    }
+
+    #[test]
+    fn pca_inducing_spans_the_top_components() {
+        // Data along the x axis with variance 4, y small: the first inducing vector is ±(2, 0).
+        let rows: Vec<f64> = (0..400).flat_map(|i| [if i % 2 == 0 { 2.0 } else { -2.0 }, if i % 4 < 2 { 0.1 } else { -0.1 }]).collect();
+        let x = Tensor::from_slice(&rows).view([400, 2]);
+        let v = f64s(&pca_inducing(&x, 2));
+        assert!((v[0].abs() - 2.0).abs() < 1e-9 && v[1].abs() < 1e-9, "{v:?}");
+        assert!((v[3].abs() - 0.1).abs() < 1e-9, "{v:?}");
+    }
+
+    #[test]
+    fn per_sample_standardisation() {
+        let h = [0.0, 10.0, 2.0, 10.0];
+        let s = standardise(&h, 1, 2, Standardise::PerSample, 0.0, None);
+        assert_eq!(s, vec![-1.0, 0.0, 1.0, 0.0]);
+    }
+}
