@@ -27,8 +27,26 @@ fn main() {
         seed: 0,
         base_dir: std::path::Path::new("."),
     };
-    println!("{:<18} {:>14} {:>12}", "calibrator", "steps/s", "ns/step");
+    println!(
+        "{:<18} {:>12} {:>14} {:>12}",
+        "calibrator", "steps", "steps/s", "ns/step"
+    );
     for name in CALIBRATORS.names() {
+        // Slow calibrators (e.g. spci) run on a prefix sized to take about a second.
+        let probe = {
+            let mut c = CALIBRATORS
+                .build(&PluginSpec::named(name), &ctx)
+                .expect(name);
+            let mut q = Vec::new();
+            c.run(val, &mut q);
+            c.start_test();
+            q.clear();
+            let t0 = Instant::now();
+            c.run(&scores[..1000], &mut q);
+            t0.elapsed().as_secs_f64() / 1000.0
+        };
+        let n = n.min(((1.0 / probe.max(1e-12)) as usize).max(1000));
+        let scores = &scores[..n];
         let mut best = f64::INFINITY;
         let mut q = Vec::with_capacity(n);
         for _ in 0..3 {
@@ -40,13 +58,14 @@ fn main() {
             c.start_test();
             q.clear();
             let t0 = Instant::now();
-            c.run(&scores, &mut q);
+            c.run(scores, &mut q);
             best = best.min(t0.elapsed().as_secs_f64());
             std::hint::black_box(&q);
         }
         println!(
-            "{:<18} {:>14.3e} {:>12.2}",
+            "{:<18} {:>12} {:>14.3e} {:>12.2}",
             name,
+            n,
             n as f64 / best,
             best * 1e9 / n as f64
         );

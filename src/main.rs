@@ -59,12 +59,32 @@ impl From<RunError> for Failure {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match dispatch(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(Failure(code, e)) => {
+    // A panic inside a plugin (e.g. a libtorch error surfacing through tch's unwrapping
+    // wrappers) is a runtime failure: one line on stderr and exit code 1, no backtrace
+    // unless RUST_BACKTRACE asks for it.
+    if std::env::var_os("RUST_BACKTRACE").is_none() {
+        std::panic::set_hook(Box::new(|info| {
+            let msg = info
+                .payload()
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| info.payload().downcast_ref::<&str>().copied())
+                .unwrap_or("unknown panic");
+            let first = msg.lines().next().unwrap_or(msg);
+            let at = info
+                .location()
+                .map(|l| format!(" ({}:{})", l.file(), l.line()))
+                .unwrap_or_default();
+            eprintln!("error: internal failure: {first}{at}");
+        }));
+    }
+    match std::panic::catch_unwind(|| dispatch(cli)) {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(Failure(code, e))) => {
             eprintln!("error: {e:#}");
             ExitCode::from(code)
         }
+        Err(_) => ExitCode::from(1),
     }
 }
 

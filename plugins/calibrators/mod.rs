@@ -5,6 +5,7 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     none,
     split_cp,
     p_control,
+    spci,
 ]);
 
 #[cfg(test)]

@@ -420,7 +420,7 @@ impl Gpr {
         let per = if p == 1 { (n * j) as f64 } else { n as f64 };
         let r_mean = (sq_dist(&x, &inducing) / (-2.0 * l2 * l2)).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
         let floor = self.p.param_floor;
-        let vs = nn::VarStore::new(Device::Cpu);
+        let mut vs = nn::VarStore::new(Device::Cpu);
         let init = |vals: Vec<f64>| Tensor::from_slice(&vals);
         let raw_l1 = vs.root().var_copy(
             "raw_l1",
@@ -431,6 +431,9 @@ impl Gpr {
             "raw_eps",
             &init(var.iter().map(|v| inv_positive((0.1 * v / per).sqrt().max(2.0 * floor), floor)).collect()),
         );
+        // Variables are created as f32; the kernel works in f64 (converted in place, so
+        // the handles above stay valid).
+        vs.double();
         self.kernel = Some(GprKernel {
             vs,
             raw_l1,

@@ -5,4 +5,5 @@ cuqds_contract::registry!(pub static ESTIMATORS: "estimator", dyn Estimator = [
     none,
     constant,
     gpr,
+    spci,
 ]);

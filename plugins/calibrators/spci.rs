@@ -1,0 +1,335 @@
+//! `spci`: Sequential Predictive Conformal Inference (Xu & Xie, ICML 2023), the
+//! paper's SPCI baseline as a calibrator (SPEC §5).
+//!
+//! At every test step a quantile random forest (Meinshausen 2006) is fitted on the
+//! most recent `window` scores: each example's features are the `lags` scores before
+//! it, its target the score itself. The forest predicts the conditional distribution of
+//! the next score from the last `lags` scores; for beta in linspace(0, alpha, `betas`)
+//! it takes the quantiles Q(beta) and Q(1 − alpha + beta) and keeps the narrowest pair.
+//! Our intervals are one-sided in the score (covered iff s ≤ q), so the threshold is
+//! that pair's upper quantile Q(1 − alpha + beta*); the lower one only selects beta*.
+//!
+//! Cost per step is independent of the stream length: O(window · lags · log window)
+//! for sorting each feature once per step, shared by all trees (bootstrap counts act as
+//! weights), then O(trees · nodes · lags · window). Each step's bootstrap draws come
+//! from an RNG seeded by (seed, step), so the result does not depend on how the stream
+//! was fed (whole-stream `run` or single `update`s) and clones continue identically.
+//! Before the test stream starts the threshold is +inf: the validation pass only fills
+//! the score window.
+use cuqds_contract::{defaults, Calibrator, Plugin};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+pub const PLUGIN: Plugin<dyn Calibrator> = Plugin {
+    summary: "SPCI (Xu & Xie 2023): quantile random forest on a sliding window of past scores",
+    defaults: defaults::<Params>,
+    build: |raw, ctx| {
+        let p: Params = ctx.params(raw)?;
+        let mut c = ctx.checker();
+        c.at_least("trees", p.trees, 1);
+        c.at_least("depth", p.depth, 1);
+        c.require("depth", p.depth <= 8, "an integer <= 8", p.depth);
+        c.at_least("lags", p.lags, 1);
+        c.at_least("betas", p.betas, 1);
+        c.require("window", p.window > p.lags + 1, "an integer > lags + 1", p.window);
+        c.finish()?;
+        Ok(Box::new(Spci::new(p, ctx.alpha, ctx.seed)))
+    },
+};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// Past scores the forest is trained on at each step.
+    pub window: usize,
+    /// Features per example: the scores just before it.
+    pub lags: usize,
+    pub trees: usize,
+    pub depth: usize,
+    /// Points of the beta grid linspace(0, alpha, betas).
+    pub betas: usize,
+    /// Minimum examples in a leaf.
+    pub min_leaf: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            window: 300,
+            lags: 10,
+            trees: 10,
+            depth: 2,
+            betas: 5,
+            min_leaf: 1,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Spci {
+    p: Params,
+    alpha: f64,
+    seed: u64,
+    /// The last `window + lags` scores.
+    recent: VecDeque<f64>,
+    q: f64,
+    testing: bool,
+    step: u64,
+}
+
+impl Spci {
+    pub fn new(p: Params, alpha: f64, seed: u64) -> Self {
+        Self {
+            recent: VecDeque::with_capacity(p.window + p.lags + 1),
+            p,
+            alpha,
+            seed,
+            q: f64::INFINITY,
+            testing: false,
+            step: 0,
+        }
+    }
+
+    fn refit(&mut self) {
+        let s: Vec<f64> = self.recent.iter().copied().collect();
+        self.q = predict_threshold(&self.p, self.alpha, &s, self.seed, self.step);
+    }
+}
+
+/// One fitted tree: internal nodes in heap order (children of k: 2k+1, 2k+2).
+struct Node {
+    feature: usize,
+    threshold: f64,
+    leaf: bool,
+}
+
+/// The SPCI threshold for the next score given the recent scores `s` (oldest first).
+pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64) -> f64 {
+    let lags = p.lags;
+    if s.len() < lags + 2 {
+        return f64::INFINITY;
+    }
+    let n = s.len() - lags; // examples: target s[i + lags], features s[i..i + lags]
+    let feat = |i: usize, f: usize| s[i + f];
+    let target = |i: usize| s[i + lags];
+    let query: Vec<f64> = s[s.len() - lags..].to_vec();
+    // Each feature sorted once per step; trees reuse the order with bootstrap weights.
+    let order: Vec<Vec<usize>> = (0..lags)
+        .map(|f| {
+            let mut o: Vec<usize> = (0..n).collect();
+            o.sort_by(|&a, &b| feat(a, f).total_cmp(&feat(b, f)));
+            o
+        })
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    // Weighted conditional distribution of the next score: (target, weight).
+    let mut dist: Vec<(f64, f64)> = Vec::new();
+    let nodes = (1usize << (p.depth + 1)) - 1;
+    for _ in 0..p.trees {
+        let mut counts = vec![0u32; n];
+        for _ in 0..n {
+            counts[rng.random_range(0..n)] += 1;
+        }
+        // membership: which node each example currently sits in (usize::MAX = out of bag).
+        let mut node_of: Vec<usize> = counts.iter().map(|&c| if c > 0 { 0 } else { usize::MAX }).collect();
+        let mut tree: Vec<Node> = (0..nodes)
+            .map(|_| Node {
+                feature: 0,
+                threshold: 0.0,
+                leaf: true,
+            })
+            .collect();
+        for k in 0..(nodes >> 1) {
+            if k > 0 && tree[(k - 1) / 2].leaf {
+                continue;
+            }
+            if let Some((f, thr)) = best_split(&order, &node_of, &counts, k, &feat, &target, p.min_leaf) {
+                tree[k] = Node {
+                    feature: f,
+                    threshold: thr,
+                    leaf: false,
+                };
+                for i in 0..n {
+                    if node_of[i] == k {
+                        node_of[i] = if feat(i, f) <= thr { 2 * k + 1 } else { 2 * k + 2 };
+                    }
+                }
+            }
+        }
+        // The query's leaf.
+        let mut k = 0;
+        while k < nodes && !tree[k].leaf {
+            k = if query[tree[k].feature] <= tree[k].threshold { 2 * k + 1 } else { 2 * k + 2 };
+        }
+        let total: u32 = (0..n).filter(|&i| node_of[i] == k).map(|i| counts[i]).sum();
+        if total == 0 {
+            continue;
+        }
+        for i in (0..n).filter(|&i| node_of[i] == k) {
+            dist.push((target(i), counts[i] as f64 / total as f64));
+        }
+    }
+    if dist.is_empty() {
+        return f64::INFINITY;
+    }
+    dist.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = dist.iter().map(|d| d.1).sum();
+    let quantile = |level: f64| {
+        let goal = level * total;
+        let mut acc = 0.0;
+        for &(v, w) in &dist {
+            acc += w;
+            if acc >= goal - 1e-12 * total {
+                return v;
+            }
+        }
+        dist[dist.len() - 1].0
+    };
+    let mut best = (f64::INFINITY, f64::INFINITY);
+    for b in 0..p.betas {
+        let beta = if p.betas == 1 { 0.0 } else { alpha * b as f64 / (p.betas - 1) as f64 };
+        let (lo, hi) = (quantile(beta), quantile(1.0 - alpha + beta));
+        if hi - lo < best.0 {
+            best = (hi - lo, hi);
+        }
+    }
+    best.1
+}
+
+/// The variance-reducing split of node `k` over all features, if any improves it.
+fn best_split(
+    order: &[Vec<usize>],
+    node_of: &[usize],
+    counts: &[u32],
+    k: usize,
+    feat: &impl Fn(usize, usize) -> f64,
+    target: &impl Fn(usize) -> f64,
+    min_leaf: usize,
+) -> Option<(usize, f64)> {
+    let (mut w_all, mut s_all, mut q_all) = (0.0, 0.0, 0.0);
+    for (i, &c) in counts.iter().enumerate() {
+        if node_of[i] == k {
+            let (w, y) = (c as f64, target(i));
+            w_all += w;
+            s_all += w * y;
+            q_all += w * y * y;
+        }
+    }
+    if w_all < 2.0 * min_leaf as f64 {
+        return None;
+    }
+    let parent = q_all - s_all * s_all / w_all;
+    let mut best: Option<(f64, usize, f64)> = None;
+    for (f, ord) in order.iter().enumerate() {
+        let (mut w, mut s, mut q) = (0.0, 0.0, 0.0);
+        let members: Vec<usize> = ord.iter().copied().filter(|&i| node_of[i] == k).collect();
+        for pair in members.windows(2) {
+            let (i, next) = (pair[0], pair[1]);
+            let (c, y) = (counts[i] as f64, target(i));
+            w += c;
+            s += c * y;
+            q += c * y * y;
+            let (a, b) = (feat(i, f), feat(next, f));
+            if a == b || w < min_leaf as f64 || w_all - w < min_leaf as f64 {
+                continue;
+            }
+            let (wr, sr, qr) = (w_all - w, s_all - s, q_all - q);
+            let sse = (q - s * s / w) + (qr - sr * sr / wr);
+            if sse < parent - 1e-12 * parent.abs() && best.is_none_or(|b| sse < b.0) {
+                best = Some((sse, f, 0.5 * (a + b)));
+            }
+        }
+    }
+    best.map(|(_, f, t)| (f, t))
+}
+
+impl Calibrator for Spci {
+    fn threshold(&self) -> f64 {
+        self.q
+    }
+    fn update(&mut self, score: f64) {
+        self.recent.push_back(score);
+        while self.recent.len() > self.p.window + self.p.lags {
+            self.recent.pop_front();
+        }
+        if self.testing {
+            self.step += 1;
+            self.refit();
+        }
+    }
+    fn start_test(&mut self) {
+        self.testing = true;
+        self.refit();
+    }
+    /// The threshold before each step is a pure function of the scores before it (and
+    /// of the step index, which seeds the bootstrap), not of earlier thresholds, so
+    /// the test stream is computed in parallel with results identical to `update`.
+    fn run(&mut self, scores: &[f64], thresholds: &mut Vec<f64>) {
+        use rayon::prelude::*;
+        if !self.testing || scores.is_empty() {
+            for &s in scores {
+                thresholds.push(self.q);
+                self.update(s);
+            }
+            return;
+        }
+        let keep = self.p.window + self.p.lags;
+        let base = self.recent.len();
+        let hist: Vec<f64> = self.recent.iter().copied().chain(scores.iter().copied()).collect();
+        let (p, alpha, seed, step0) = (&self.p, self.alpha, self.seed, self.step);
+        thresholds.push(self.q);
+        let rest: Vec<f64> = (1..=scores.len())
+            .into_par_iter()
+            .map(|k| {
+                let end = base + k;
+                predict_threshold(p, alpha, &hist[end.saturating_sub(keep)..end], seed, step0 + k as u64)
+            })
+            .collect();
+        self.q = rest[rest.len() - 1];
+        thresholds.extend_from_slice(&rest[..rest.len() - 1]);
+        self.step += scores.len() as u64;
+        self.recent = hist[hist.len().saturating_sub(keep)..].iter().copied().collect();
+    }
+    fn clone_box(&self) -> Box<dyn Calibrator> {
+        Box::new(self.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threshold_tracks_the_scale_of_recent_scores() {
+        let p = Params::default();
+        let lo: Vec<f64> = (0..310).map(|i| ((i * 37) % 100) as f64 / 100.0).collect();
+        // Scaling by a power of two is exact, so every split decision is the same.
+        let hi: Vec<f64> = lo.iter().map(|v| v * 8.0).collect();
+        let (a, b) = (predict_threshold(&p, 0.1, &lo, 1, 0), predict_threshold(&p, 0.1, &hi, 1, 0));
+        assert!(a > 0.5 && a <= 0.99, "{a}");
+        assert_eq!(b, 8.0 * a, "scale equivariant");
+    }
+
+    #[test]
+    fn long_run_coverage_on_iid_scores() {
+        let mut c = Spci::new(Params::default(), 0.1, 3);
+        let mut x = 12345u64;
+        let mut next = || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            -(1.0 - (x >> 11) as f64 / (1u64 << 53) as f64).ln()
+        };
+        for _ in 0..300 {
+            c.update(next());
+        }
+        c.start_test();
+        let mut miss = 0;
+        for _ in 0..3000 {
+            let s = next();
+            miss += cuqds_contract::is_miss(s, c.threshold()) as usize;
+            c.update(s);
+        }
+        let rate = miss as f64 / 3000.0;
+        assert!((0.04..0.16).contains(&rate), "miss rate {rate}");
+    }
+}
