@@ -150,9 +150,9 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
                     threshold: thr,
                     leaf: false,
                 };
-                for i in 0..n {
-                    if node_of[i] == k {
-                        node_of[i] = if feat(i, f) <= thr { 2 * k + 1 } else { 2 * k + 2 };
+                for (i, node) in node_of.iter_mut().enumerate() {
+                    if *node == k {
+                        *node = if feat(i, f) <= thr { 2 * k + 1 } else { 2 * k + 2 };
                     }
                 }
             }
