@@ -258,35 +258,94 @@ pub fn parse(source: &str, default_name: &str, base_dir: &Path) -> Result<Experi
             default_name.to_string()
         }
     };
-    let (axes, values) = match root.get("matrix") {
-        None | Some(Value::Null) => (Vec::new(), Vec::new()),
-        Some(m) => matrix_axes(m, &mut problems),
+    let mut matrix = match root.get("matrix") {
+        None | Some(Value::Null) => Mapping::new(),
+        Some(Value::Mapping(m)) => m.clone(),
+        Some(other) => {
+            problems.push(
+                "matrix",
+                format!(
+                    "expected a mapping of axis → list of values, found {}",
+                    kind_of(other)
+                ),
+            );
+            Mapping::new()
+        }
     };
+    let exclude = matrix.remove("exclude");
+    let include = matrix.remove("include");
+    let (axes, values) = matrix_axes(&matrix, &mut problems);
+    let exclude = rules(exclude.as_ref(), "exclude", &axes, &mut problems);
+    let include = rules(include.as_ref(), "include", &axes, &mut problems);
     let mut base = root.clone();
     base.remove("matrix");
     base.remove("name");
 
+    // Every cell as (value per axis, where each value came from).
+    let mut assignments: Vec<(Vec<Option<Value>>, Vec<String>)> = Vec::new();
+    for combo in cartesian(&values.iter().map(Vec::len).collect::<Vec<_>>()) {
+        let vals: Vec<Option<Value>> = combo
+            .iter()
+            .enumerate()
+            .map(|(a, &c)| Some(values[a][c].clone()))
+            .collect();
+        let excluded = exclude.iter().any(|rule| {
+            rule.iter().all(|(a, v)| {
+                vals[*a]
+                    .as_ref()
+                    .is_some_and(|x| x == v || show(x) == show(v))
+            })
+        });
+        if !excluded {
+            let origin = combo
+                .iter()
+                .enumerate()
+                .map(|(a, c)| format!("matrix.{}[{c}]", axes[a]))
+                .collect();
+            assignments.push((vals, origin));
+        }
+    }
+    for (r, rule) in include.iter().enumerate() {
+        let mut vals = vec![None; axes.len()];
+        for (a, v) in rule {
+            vals[*a] = Some(v.clone());
+        }
+        let origin = axes
+            .iter()
+            .map(|a| format!("matrix.include[{r}].{a}"))
+            .collect();
+        assignments.push((vals, origin));
+    }
+
     let mut cells = Vec::new();
-    let combos = cartesian(&values.iter().map(Vec::len).collect::<Vec<_>>());
-    for (i, combo) in combos.iter().enumerate() {
+    for (vals, origin) in &assignments {
         let mut doc = base.clone();
         let mut labels = Vec::new();
-        for (a, &choice) in combo.iter().enumerate() {
-            let value = &values[a][choice];
-            if let Err(p) = set_path(&mut doc, &axes[a], value.clone()) {
-                problems.push(format!("matrix.{}", axes[a]), p);
+        for (a, value) in vals.iter().enumerate() {
+            match value {
+                Some(value) => {
+                    if let Err(p) = set_path(&mut doc, &axes[a], value.clone()) {
+                        problems.push(origin[a].clone(), p);
+                    }
+                    labels.push((axes[a].clone(), show(value)));
+                }
+                None => labels.push((
+                    axes[a].clone(),
+                    get_path(&base, &axes[a])
+                        .map(show)
+                        .unwrap_or_else(|| "default".into()),
+                )),
             }
-            labels.push((axes[a].clone(), show(value)));
         }
         match check_cell(&doc, base_dir) {
             Ok(config) => cells.push(Cell {
-                id: format!("{i:03}"),
+                id: format!("{:03}", cells.len()),
                 axes: labels,
                 config,
             }),
             Err(ps) => {
                 for p in ps.0 {
-                    let p = relocate(p, &axes, combo);
+                    let p = relocate(p, &axes, vals, origin);
                     if !problems.0.contains(&p) {
                         problems.0.push(p);
                     }
@@ -315,29 +374,81 @@ fn is_safe_name(s: &str) -> bool {
 }
 
 /// A problem inside an axis' value points at the matrix entry that set it.
-fn relocate(p: Problem, axes: &[String], combo: &[usize]) -> Problem {
+fn relocate(p: Problem, axes: &[String], vals: &[Option<Value>], origin: &[String]) -> Problem {
     for (a, axis) in axes.iter().enumerate() {
-        if p.path == *axis || p.path.starts_with(&format!("{axis}.")) {
-            return Problem::new(
-                format!("matrix.{axis}[{}]{}", combo[a], &p.path[axis.len()..]),
-                p.message,
-            );
+        if vals[a].is_some() && (p.path == *axis || p.path.starts_with(&format!("{axis}."))) {
+            return Problem::new(format!("{}{}", origin[a], &p.path[axis.len()..]), p.message);
         }
     }
     p
 }
 
-fn matrix_axes(m: &Value, problems: &mut Problems) -> (Vec<String>, Vec<Vec<Value>>) {
-    let Value::Mapping(m) = m else {
-        problems.push(
-            "matrix",
-            format!(
-                "expected a mapping of axis → list of values, found {}",
-                kind_of(m)
-            ),
-        );
-        return (Vec::new(), Vec::new());
+/// `exclude` / `include` rules: a list of mappings from axis name to value.
+fn rules(
+    v: Option<&Value>,
+    key: &str,
+    axes: &[String],
+    problems: &mut Problems,
+) -> Vec<Vec<(usize, Value)>> {
+    let path = join("matrix", key);
+    let list = match v {
+        None | Some(Value::Null) => return Vec::new(),
+        Some(Value::Sequence(s)) => s,
+        Some(other) => {
+            problems.push(
+                path,
+                format!(
+                    "expected a list of mappings from axis to value, found {}",
+                    kind_of(other)
+                ),
+            );
+            return Vec::new();
+        }
     };
+    let mut out = Vec::new();
+    for (i, rule) in list.iter().enumerate() {
+        let Value::Mapping(m) = rule else {
+            problems.push(
+                format!("{path}[{i}]"),
+                format!(
+                    "expected a mapping from axis to value, found {}",
+                    kind_of(rule)
+                ),
+            );
+            continue;
+        };
+        let mut r = Vec::new();
+        for (k, v) in m {
+            let name = k.as_str().unwrap_or_default();
+            match axes.iter().position(|a| a == name) {
+                Some(a) => r.push((a, v.clone())),
+                None => problems.0.push(cuqds_contract::params::unknown_name(
+                    &format!("{path}[{i}].{name}"),
+                    "matrix axis",
+                    name,
+                    axes.iter().map(String::as_str),
+                )),
+            }
+        }
+        if r.is_empty() {
+            problems.push(format!("{path}[{i}]"), "a rule must name at least one axis");
+        }
+        out.push(r);
+    }
+    out
+}
+
+/// The value at a dotted key path, if present.
+fn get_path<'a>(doc: &'a Mapping, path: &str) -> Option<&'a Value> {
+    let mut parts = path.split('.');
+    let mut cur = doc.get(parts.next()?)?;
+    for part in parts {
+        cur = cur.as_mapping()?.get(part)?;
+    }
+    Some(cur)
+}
+
+fn matrix_axes(m: &Mapping, problems: &mut Problems) -> (Vec<String>, Vec<Vec<Value>>) {
     let (mut axes, mut values) = (Vec::new(), Vec::new());
     for (k, v) in m {
         let Some(axis) = k.as_str() else {
@@ -703,5 +814,52 @@ mod tests {
         assert_eq!(cartesian(&[]).len(), 1);
         assert_eq!(cartesian(&[2, 3]).len(), 6);
         assert_eq!(cartesian(&[2, 0]).len(), 0);
+    }
+}
+
+#[cfg(test)]
+mod matrix_rules {
+    use super::*;
+
+    const BASE: &str = "model: {name: constant_velocity}\nmatrix:\n  estimator: [none, constant]\n  calibrator: [none, split_cp, p_control]\n";
+
+    #[test]
+    fn exclude_and_include() {
+        let yaml = format!(
+            "{BASE}  exclude:\n    - {{estimator: none, calibrator: split_cp}}\n    - {{estimator: none, calibrator: {{name: p_control}}}}\n  include:\n    - {{estimator: {{name: constant, params: {{value: 2}}}}, calibrator: p_control}}\n"
+        );
+        let e = parse(&yaml, "t", Path::new(".")).unwrap();
+        let labels: Vec<String> = e
+            .cells
+            .iter()
+            .map(|c| format!("{}/{}", c.axes[0].1, c.axes[1].1))
+            .collect();
+        assert_eq!(
+            labels,
+            [
+                "none/none",
+                "constant/none",
+                "constant/split_cp",
+                "constant/p_control",
+                "constant(value=2)/p_control"
+            ]
+        );
+        assert_eq!(e.cells[4].id, "004");
+    }
+
+    #[test]
+    fn rules_name_existing_axes() {
+        let yaml = format!("{BASE}  exclude:\n    - {{calibratr: none}}\n");
+        let err = parse(&yaml, "t", Path::new(".")).unwrap_err();
+        assert_eq!(
+            err.0[0].to_string(),
+            "matrix.exclude[0].calibratr: unknown matrix axis `calibratr`; known: estimator, calibrator (did you mean `calibrator`?)"
+        );
+        let yaml = format!("{BASE}  include:\n    - {{calibrator: {{name: nope}}}}\n");
+        let err = parse(&yaml, "t", Path::new(".")).unwrap_err();
+        assert!(
+            err.0[0].path == "matrix.include[0].calibrator.name",
+            "{err}"
+        );
     }
 }

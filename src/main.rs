@@ -30,6 +30,9 @@ enum Command {
         /// Output directory (default: `output.dir` of the config, else results/<name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Print the resolved cells and how they share training, then stop.
+        #[arg(long)]
+        dry_run: bool,
     },
     /// Check experiment files and report every problem, without running anything.
     Validate {
@@ -91,7 +94,15 @@ fn main() -> ExitCode {
 fn dispatch(cli: Cli) -> Result<(), Failure> {
     let progress = Progress { quiet: cli.quiet };
     match cli.command {
-        Command::Run { config, out } => run(&config, out, progress),
+        Command::Run {
+            config,
+            dry_run: true,
+            ..
+        } => {
+            print!("{}", dry_run(&config::load(&config)?));
+            Ok(())
+        }
+        Command::Run { config, out, .. } => run(&config, out, progress),
         Command::Validate { configs } => validate(&configs),
         Command::Plugins => {
             print!("{}", plugin_listing());
@@ -125,6 +136,33 @@ fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Resu
     println!("{md}");
     progress.note(format!("results in {}", dir.display()));
     Ok(())
+}
+
+/// The cells of an experiment, one row each, with the inference group they share.
+fn dry_run(exp: &config::Experiment) -> String {
+    let mut keys: Vec<String> = Vec::new();
+    let mut b = tabled::builder::Builder::default();
+    let mut header = vec!["cell".to_string()];
+    header.extend(exp.axes.iter().cloned());
+    header.push("group".into());
+    b.push_record(header);
+    for c in &exp.cells {
+        let key = c.config.inference_key();
+        let g = keys.iter().position(|k| *k == key).unwrap_or_else(|| {
+            keys.push(key);
+            keys.len() - 1
+        });
+        let mut row = vec![c.id.clone()];
+        row.extend(c.axes.iter().map(|(_, v)| v.clone()));
+        row.push((g + 1).to_string());
+        b.push_record(row);
+    }
+    format!(
+        "{}\n{} cell(s), {} training/inference group(s)\n",
+        b.build().with(tabled::settings::Style::markdown()),
+        exp.cells.len(),
+        keys.len()
+    )
 }
 
 fn validate(paths: &[PathBuf]) -> Result<(), Failure> {
