@@ -33,6 +33,13 @@ enum Command {
         /// Print the resolved cells and how they share training, then stop.
         #[arg(long)]
         dry_run: bool,
+        /// Skip cells whose results in the output directory are complete.
+        #[arg(long)]
+        resume: bool,
+        /// Independent training groups run at once (libtorch threads are divided
+        /// among them so that jobs × threads never exceeds the cores).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
     },
     /// Check experiment files and report every problem, without running anything.
     Validate {
@@ -102,7 +109,13 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             print!("{}", dry_run(&config::load(&config)?));
             Ok(())
         }
-        Command::Run { config, out, .. } => run(&config, out, progress),
+        Command::Run {
+            config,
+            out,
+            resume,
+            jobs,
+            ..
+        } => run(&config, out, RunFlags { resume, jobs }, progress),
         Command::Validate { configs } => validate(&configs),
         Command::Plugins => {
             print!("{}", plugin_listing());
@@ -120,7 +133,17 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
     }
 }
 
-fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Result<(), Failure> {
+struct RunFlags {
+    resume: bool,
+    jobs: usize,
+}
+
+fn run(
+    path: &std::path::Path,
+    out: Option<PathBuf>,
+    flags: RunFlags,
+    progress: Progress,
+) -> Result<(), Failure> {
     let exp = config::load(path)?;
     let dir = out.unwrap_or_else(|| exp.output_dir());
     progress.note(format!(
@@ -130,8 +153,17 @@ fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Resu
         dir.display()
     ));
     let mut sink = RunDir::new(dir.clone(), &exp);
+    sink.resume = flags.resume;
     sink.write_config(&exp).map_err(RunError::from)?;
-    let results = pipeline::run(&exp, &progress, &mut sink)?;
+    let jobs = flags.jobs.max(1);
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    if jobs > 1 {
+        // libtorch's intra-op pool is process-wide: share the cores among the jobs.
+        tch::set_num_threads((cores / jobs).max(1) as i32);
+    }
+    let results = pipeline::run(&exp, &progress, &sink, jobs)?;
     let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
     println!("{md}");
     progress.note(format!("results in {}", dir.display()));

@@ -15,7 +15,9 @@ use cuqds_contract::{
 use cuqds_plugins::{CALIBRATORS, DATASETS, ESTIMATORS, MODELS, SCORES};
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
+use std::sync::Mutex;
 use std::time::Instant;
 
 #[derive(Debug, thiserror::Error)]
@@ -65,9 +67,14 @@ struct Group {
     sq_res: Vec<f64>,
 }
 
-/// Called with each finished cell so that outputs are written as soon as they exist.
-pub trait CellSink {
-    fn cell_done(&mut self, result: &CellResult, steps: StepColumns) -> Result<(), RunError>;
+/// Receives each finished cell so that outputs are written as soon as they exist, and
+/// knows which cells are already complete (for `--resume`). Shared by worker threads.
+pub trait CellSink: Sync {
+    fn cell_done(&self, result: &CellResult, steps: StepColumns) -> Result<(), RunError>;
+    /// The stored result of a cell that is already complete, if any.
+    fn completed(&self, _cell: &Cell) -> Option<CellResult> {
+        None
+    }
 }
 
 /// Per-step output of one cell (SPEC §8 `steps.parquet`).
@@ -205,169 +212,255 @@ fn scores(score: &dyn cuqds_contract::Score, s: &Stream, sigma: &Sigmas) -> Vec<
         .collect()
 }
 
-/// Run every cell of an experiment, handing each finished cell to `sink`.
+/// Cells grouped by [`CellConfig::inference_key`], groups in order of first appearance:
+/// one training and one inference pass per group.
+pub fn groups(cells: &[Cell]) -> Vec<Vec<&Cell>> {
+    let mut keys: Vec<String> = Vec::new();
+    let mut out: Vec<Vec<&Cell>> = Vec::new();
+    for c in cells {
+        let key = c.config.inference_key();
+        match keys.iter().position(|k| *k == key) {
+            Some(g) => out[g].push(c),
+            None => {
+                keys.push(key);
+                out.push(vec![c]);
+            }
+        }
+    }
+    out
+}
+
+/// Run every cell of an experiment, handing each finished cell to `sink`. Cells the
+/// sink reports as already complete (`--resume`) are not recomputed; a group whose
+/// cells are all complete is skipped entirely. Up to `jobs` groups run at once, each
+/// on its own thread with its own tensors; results come back in cell order.
 pub fn run(
     exp: &Experiment,
     progress: &Progress,
-    sink: &mut dyn CellSink,
+    sink: &dyn CellSink,
+    jobs: usize,
+) -> Result<Vec<CellResult>, RunError> {
+    let groups = groups(&exp.cells);
+    let data_cache: Mutex<HashMap<String, Arc<Splits>>> = Mutex::new(HashMap::new());
+    let cells_bar = progress.bar(exp.cells.len() as u64, "cells");
+    let next = AtomicUsize::new(0);
+    let outcome: Mutex<Vec<Result<Vec<CellResult>, RunError>>> = Mutex::new(Vec::new());
+    let worker = || loop {
+        let gi = next.fetch_add(1, Ordering::SeqCst);
+        let Some(cells) = groups.get(gi) else { break };
+        let failed = outcome
+            .lock()
+            .map(|o| o.iter().any(Result::is_err))
+            .unwrap_or(true);
+        if failed {
+            break;
+        }
+        let mut done = Vec::new();
+        let mut pending = Vec::new();
+        for &c in cells {
+            match sink.completed(c) {
+                Some(r) => {
+                    done.push(r);
+                    cells_bar.inc(1);
+                }
+                None => pending.push(c),
+            }
+        }
+        let r = if pending.is_empty() {
+            Ok(done)
+        } else {
+            run_group(
+                exp,
+                gi,
+                groups.len(),
+                &pending,
+                &data_cache,
+                progress,
+                sink,
+                &cells_bar,
+            )
+            .map(|mut r| {
+                r.extend(done);
+                r
+            })
+        };
+        if let Ok(mut o) = outcome.lock() {
+            o.push(r);
+        }
+    };
+    std::thread::scope(|s| {
+        for _ in 1..jobs.max(1).min(groups.len().max(1)) {
+            s.spawn(worker);
+        }
+        worker();
+    });
+    cells_bar.finish();
+    let mut results = Vec::new();
+    for r in outcome.into_inner().unwrap_or_default() {
+        results.extend(r?);
+    }
+    results.sort_by(|a, b| a.cell.id.cmp(&b.cell.id));
+    Ok(results)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_group(
+    exp: &Experiment,
+    gi: usize,
+    ngroups: usize,
+    cells: &[&Cell],
+    data_cache: &Mutex<HashMap<String, Arc<Splits>>>,
+    progress: &Progress,
+    sink: &dyn CellSink,
+    cells_bar: &indicatif::ProgressBar,
 ) -> Result<Vec<CellResult>, RunError> {
     let base = exp.base_dir.as_path();
-    // Groups in order of first appearance.
-    let mut order: Vec<String> = Vec::new();
-    let mut groups: HashMap<String, Vec<&Cell>> = HashMap::new();
-    for c in &exp.cells {
-        let key = c.config.inference_key();
-        if !groups.contains_key(&key) {
-            order.push(key.clone());
-        }
-        groups.entry(key).or_default().push(c);
-    }
-    let mut data_cache: HashMap<String, Arc<Splits>> = HashMap::new();
     let mut results = Vec::new();
-    let cells_bar = progress.bar(exp.cells.len() as u64, "cells");
-    for (gi, key) in order.iter().enumerate() {
-        let cells = &groups[key];
-        let cfg = &cells[0].config;
-        let tag = format!("[group {}/{}]", gi + 1, order.len());
+    let cfg = &cells[0].config;
+    let tag = format!("[group {}/{}]", gi + 1, ngroups);
 
-        let data_key = serde_json::json!({"seed": cfg.seed, "dataset": cfg.dataset}).to_string();
-        let splits = match data_cache.get(&data_key) {
-            Some(s) => s.clone(),
-            None => {
-                let sp = progress.spinner(format!("{tag} loading dataset {}", cfg.dataset.name));
-                let ds = build(&DATASETS, &cfg.dataset, "dataset", cfg, base)?;
-                let s = Arc::new(ds.load()?);
-                for (name, split) in [
-                    ("train", &s.train),
-                    ("validation", &s.val),
-                    ("test", &s.test),
-                ] {
-                    if split.is_empty() {
-                        return Err(PluginError::input(
-                            &cfg.dataset.name,
-                            None,
-                            format!("the {name} split is empty"),
-                        )
-                        .into());
-                    }
-                    split.validate().map_err(|e| {
-                        bad_output(&format!("dataset {} ({name} split)", cfg.dataset.name), e)
-                    })?;
+    let data_key = serde_json::json!({"seed": cfg.seed, "dataset": cfg.dataset}).to_string();
+    let cached = data_cache
+        .lock()
+        .ok()
+        .and_then(|c| c.get(&data_key).cloned());
+    let splits = match cached {
+        Some(s) => s,
+        None => {
+            let sp = progress.spinner(format!("{tag} loading dataset {}", cfg.dataset.name));
+            let ds = build(&DATASETS, &cfg.dataset, "dataset", cfg, base)?;
+            let s = Arc::new(ds.load()?);
+            for (name, split) in [
+                ("train", &s.train),
+                ("validation", &s.val),
+                ("test", &s.test),
+            ] {
+                if split.is_empty() {
+                    return Err(PluginError::input(
+                        &cfg.dataset.name,
+                        None,
+                        format!("the {name} split is empty"),
+                    )
+                    .into());
                 }
-                sp.finish();
-                data_cache.insert(data_key, s.clone());
-                s
+                split.validate().map_err(|e| {
+                    bad_output(&format!("dataset {} ({name} split)", cfg.dataset.name), e)
+                })?;
             }
-        };
+            sp.finish();
+            if let Ok(mut c) = data_cache.lock() {
+                c.insert(data_key, s.clone());
+            }
+            s
+        }
+    };
 
-        let mut model = build(&MODELS, &cfg.model, "model", cfg, base)?;
-        let sp = progress.spinner(format!("{tag} training {}", cfg.model.name));
-        model.fit(&splits.train, &splits.val)?;
-        let mut est = build(&ESTIMATORS, &cfg.estimator, "estimator", cfg, base)?;
-        est.fit(&splits.train, model.as_ref())?;
-        sp.finish();
+    let mut model = build(&MODELS, &cfg.model, "model", cfg, base)?;
+    let sp = progress.spinner(format!("{tag} training {}", cfg.model.name));
+    model.fit(&splits.train, &splits.val)?;
+    let mut est = build(&ESTIMATORS, &cfg.estimator, "estimator", cfg, base)?;
+    est.fit(&splits.train, model.as_ref())?;
+    sp.finish();
 
-        let sp = progress.spinner(format!("{tag} inference on validation and test streams"));
-        let mname = format!("model {}", cfg.model.name);
-        let mut val = Stream {
-            preds: predict(model.as_ref(), &mname, &splits.val)?,
-            data: splits.val.clone(),
-            sigma: None,
-        };
-        let mut test = Stream {
-            preds: predict(model.as_ref(), &mname, &splits.test)?,
-            data: splits.test.clone(),
-            sigma: None,
-        };
-        let (sv, st) = sigmas(
-            est.as_mut(),
-            &format!("estimator {}", cfg.estimator.name),
-            &val,
-            &test,
-        )?;
-        val.sigma = sv;
-        test.sigma = st;
-        let sq_res = metrics::top_mode_sq_residuals(&test.data, &test.preds);
-        sp.finish();
-        let group = Group {
-            info: Arc::new(splits.info.clone()),
-            val,
-            test,
-            sq_res,
-        };
+    let sp = progress.spinner(format!("{tag} inference on validation and test streams"));
+    let mname = format!("model {}", cfg.model.name);
+    let mut val = Stream {
+        preds: predict(model.as_ref(), &mname, &splits.val)?,
+        data: splits.val.clone(),
+        sigma: None,
+    };
+    let mut test = Stream {
+        preds: predict(model.as_ref(), &mname, &splits.test)?,
+        data: splits.test.clone(),
+        sigma: None,
+    };
+    let (sv, st) = sigmas(
+        est.as_mut(),
+        &format!("estimator {}", cfg.estimator.name),
+        &val,
+        &test,
+    )?;
+    val.sigma = sv;
+    test.sigma = st;
+    let sq_res = metrics::top_mode_sq_residuals(&test.data, &test.preds);
+    sp.finish();
+    let group = Group {
+        info: Arc::new(splits.info.clone()),
+        val,
+        test,
+        sq_res,
+    };
 
-        let mut acc_cache: Vec<(Vec<usize>, StepAccuracy)> = Vec::new();
-        let mut score_cache: Vec<(cuqds_contract::PluginSpec, Vec<f64>, Vec<f64>)> = Vec::new();
-        for cell in cells {
-            let c = &cell.config;
-            if !acc_cache.iter().any(|(k, _)| *k == c.metrics.ks) {
-                acc_cache.push((
-                    c.metrics.ks.clone(),
-                    metrics::accuracy(&group.test.data, &group.test.preds, &c.metrics.ks),
+    let mut acc_cache: Vec<(Vec<usize>, StepAccuracy)> = Vec::new();
+    let mut score_cache: Vec<(cuqds_contract::PluginSpec, Vec<f64>, Vec<f64>)> = Vec::new();
+    for cell in cells {
+        let c = &cell.config;
+        if !acc_cache.iter().any(|(k, _)| *k == c.metrics.ks) {
+            acc_cache.push((
+                c.metrics.ks.clone(),
+                metrics::accuracy(&group.test.data, &group.test.preds, &c.metrics.ks),
+            ));
+        }
+        let acc = &acc_cache
+            .iter()
+            .find(|(k, _)| *k == c.metrics.ks)
+            .unwrap()
+            .1;
+        let mut m = metrics::accuracy_metrics(acc, c.metrics.miss_threshold);
+        let (mut ns, mut thresholds, mut test_scores) = (None, None, None);
+        if let (Some(sval), Some(stest)) = (&group.val.sigma, &group.test.sigma) {
+            if !score_cache.iter().any(|(s, _, _)| *s == c.score) {
+                let score = build(&SCORES, &c.score, "score", c, base)?;
+                score_cache.push((
+                    c.score.clone(),
+                    scores(score.as_ref(), &group.val, sval),
+                    scores(score.as_ref(), &group.test, stest),
                 ));
             }
-            let acc = &acc_cache
-                .iter()
-                .find(|(k, _)| *k == c.metrics.ks)
-                .unwrap()
-                .1;
-            let mut m = metrics::accuracy_metrics(acc, c.metrics.miss_threshold);
-            let (mut ns, mut thresholds, mut test_scores) = (None, None, None);
-            if let (Some(sval), Some(stest)) = (&group.val.sigma, &group.test.sigma) {
-                if !score_cache.iter().any(|(s, _, _)| *s == c.score) {
-                    let score = build(&SCORES, &c.score, "score", c, base)?;
-                    score_cache.push((
-                        c.score.clone(),
-                        scores(score.as_ref(), &group.val, sval),
-                        scores(score.as_ref(), &group.test, stest),
-                    ));
-                }
-                let (_, vs, ts) = score_cache.iter().find(|(s, _, _)| *s == c.score).unwrap();
-                let mut cal = build(&CALIBRATORS, &c.calibrator, "calibrator", c, base)?;
-                let mut q = Vec::with_capacity(vs.len().max(ts.len()));
-                cal.run(vs, &mut q);
-                cal.start_test();
-                q.clear();
-                let t0 = Instant::now();
-                cal.run(ts, &mut q);
-                ns = Some(t0.elapsed().as_nanos() as f64 / ts.len().max(1) as f64);
-                if let Some(bad) = q.iter().position(|v| v.is_nan()) {
-                    return Err(bad_output(
-                        &format!("calibrator {}", c.calibrator.name),
-                        format!("a NaN threshold at test step {bad}"),
-                    ));
-                }
-                m.extend(metrics::calibration_metrics(&metrics::CalibrationInput {
-                    alpha: c.alpha,
-                    scores: ts,
-                    thresholds: &q,
-                    sigma: stest,
-                    sq_res: &group.sq_res,
-                    pred_len: group.test.data.pred_len,
-                }));
-                thresholds = Some(q);
-                test_scores = Some(ts.as_slice());
+            let (_, vs, ts) = score_cache.iter().find(|(s, _, _)| *s == c.score).unwrap();
+            let mut cal = build(&CALIBRATORS, &c.calibrator, "calibrator", c, base)?;
+            let mut q = Vec::with_capacity(vs.len().max(ts.len()));
+            cal.run(vs, &mut q);
+            cal.start_test();
+            q.clear();
+            let t0 = Instant::now();
+            cal.run(ts, &mut q);
+            ns = Some(t0.elapsed().as_nanos() as f64 / ts.len().max(1) as f64);
+            if let Some(bad) = q.iter().position(|v| v.is_nan()) {
+                return Err(bad_output(
+                    &format!("calibrator {}", c.calibrator.name),
+                    format!("a NaN threshold at test step {bad}"),
+                ));
             }
-            let result = CellResult {
-                cell: (*cell).clone(),
-                metrics: m,
-                ns_per_step: ns,
-                info: group.info.clone(),
-            };
-            sink.cell_done(
-                &result,
-                StepColumns {
-                    data: &group.test.data,
-                    sigma: group.test.sigma.as_ref(),
-                    thresholds: thresholds.as_deref(),
-                    scores: test_scores,
-                    accuracy: acc,
-                },
-            )?;
-            results.push(result);
-            cells_bar.inc(1);
+            m.extend(metrics::calibration_metrics(&metrics::CalibrationInput {
+                alpha: c.alpha,
+                scores: ts,
+                thresholds: &q,
+                sigma: stest,
+                sq_res: &group.sq_res,
+                pred_len: group.test.data.pred_len,
+            }));
+            thresholds = Some(q);
+            test_scores = Some(ts.as_slice());
         }
+        let result = CellResult {
+            cell: (*cell).clone(),
+            metrics: m,
+            ns_per_step: ns,
+            info: group.info.clone(),
+        };
+        sink.cell_done(
+            &result,
+            StepColumns {
+                data: &group.test.data,
+                sigma: group.test.sigma.as_ref(),
+                thresholds: thresholds.as_deref(),
+                scores: test_scores,
+                accuracy: acc,
+            },
+        )?;
+        results.push(result);
+        cells_bar.inc(1);
     }
-    cells_bar.finish();
     Ok(results)
 }

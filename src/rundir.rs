@@ -18,12 +18,23 @@ use std::path::{Path, PathBuf};
 pub struct RunDir {
     pub dir: PathBuf,
     write_steps: bool,
+    /// Reuse complete cells found in the directory (`--resume`).
+    pub resume: bool,
 }
 
 impl RunDir {
     pub fn new(dir: PathBuf, exp: &Experiment) -> Self {
         let write_steps = exp.cells.iter().all(|c| c.config.output.steps);
-        Self { dir, write_steps }
+        Self {
+            dir,
+            write_steps,
+            resume: false,
+        }
+    }
+
+    /// `cells/<id>/result.json`: written last, so its presence means the cell is complete.
+    pub fn result_path(&self, cell: &Cell) -> PathBuf {
+        self.dir.join("cells").join(&cell.id).join("result.json")
     }
 
     pub fn steps_path(&self, cell: &Cell) -> PathBuf {
@@ -180,12 +191,84 @@ pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
 }
 
 impl CellSink for RunDir {
-    fn cell_done(&mut self, r: &CellResult, s: StepColumns) -> Result<(), RunError> {
-        if !self.write_steps {
-            return Ok(());
+    fn cell_done(&self, r: &CellResult, s: StepColumns) -> Result<(), RunError> {
+        if self.write_steps {
+            write_steps(&self.steps_path(&r.cell), r, &s)?;
         }
-        write_steps(&self.steps_path(&r.cell), r, &s).map_err(RunError::from)
+        output::write_text(
+            &self.result_path(&r.cell),
+            &(result_json(r).to_string() + "\n"),
+        )?;
+        Ok(())
     }
+
+    fn completed(&self, cell: &Cell) -> Option<CellResult> {
+        if !self.resume {
+            return None;
+        }
+        let text = std::fs::read_to_string(self.result_path(cell)).ok()?;
+        let r = parse_result(&text, cell)?;
+        // Steps are part of a complete cell when the run writes them.
+        if self.write_steps && !self.steps_path(cell).exists() {
+            return None;
+        }
+        Some(r)
+    }
+}
+
+/// A finished cell as stored in `cells/<id>/result.json`.
+pub fn result_json(r: &CellResult) -> serde_json::Value {
+    let metrics: serde_json::Map<String, serde_json::Value> = r
+        .metrics
+        .0
+        .iter()
+        .map(|(k, v)| (k.clone(), json_metric(*v)))
+        .collect();
+    serde_json::json!({
+        "cell": r.cell.id,
+        "config": r.cell.config,
+        "axes": axes_json(&r.cell),
+        "metrics": metrics,
+        "ns_per_step": json_metric(r.ns_per_step),
+        "info": {
+            "protocol": r.info.protocol,
+            "change_points": r.info.change_points,
+            "skipped": r.info.skipped,
+        },
+    })
+}
+
+/// Read a stored result back; `None` unless it belongs to exactly this cell config.
+pub fn parse_result(text: &str, cell: &Cell) -> Option<CellResult> {
+    let v: serde_json::Value = serde_json::from_str(text).ok()?;
+    if v["cell"] != cell.id || v["config"] != serde_json::to_value(&cell.config).ok()? {
+        return None;
+    }
+    let metric = |x: &serde_json::Value| match x {
+        serde_json::Value::Number(n) => n.as_f64(),
+        serde_json::Value::String(s) if s == "inf" => Some(f64::INFINITY),
+        serde_json::Value::String(s) if s == "-inf" => Some(f64::NEG_INFINITY),
+        _ => None,
+    };
+    let metrics = Metrics(
+        v["metrics"]
+            .as_object()?
+            .iter()
+            .map(|(k, x)| (k.clone(), metric(x)))
+            .collect(),
+    );
+    let info = &v["info"];
+    let info = cuqds_contract::DatasetInfo {
+        protocol: info["protocol"].as_str().unwrap_or_default().to_string(),
+        change_points: serde_json::from_value(info["change_points"].clone()).unwrap_or_default(),
+        skipped: serde_json::from_value(info["skipped"].clone()).unwrap_or_default(),
+    };
+    Some(CellResult {
+        cell: cell.clone(),
+        metrics,
+        ns_per_step: metric(&v["ns_per_step"]),
+        info: std::sync::Arc::new(info),
+    })
 }
 
 fn write_steps(path: &Path, r: &CellResult, s: &StepColumns) -> Result<(), OutputError> {
