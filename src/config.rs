@@ -145,6 +145,8 @@ pub struct Experiment {
     pub cells: Vec<Cell>,
     /// The file's YAML as read.
     pub source: String,
+    /// Extra tables (presets of the paper's tables, pivots) for `tables.md`.
+    pub tables: Vec<crate::report::TableSpec>,
 }
 
 impl Experiment {
@@ -193,6 +195,7 @@ const TOP_KEYS: &[&str] = &[
     "train",
     "metrics",
     "output",
+    "tables",
     "matrix",
 ];
 
@@ -280,6 +283,27 @@ pub fn parse(source: &str, default_name: &str, base_dir: &Path) -> Result<Experi
     let mut base = root.clone();
     base.remove("matrix");
     base.remove("name");
+    base.remove("tables");
+    let tables: Vec<crate::report::TableSpec> = section(&root, "tables", &mut problems);
+    for (i, t) in tables.iter().enumerate() {
+        match t {
+            crate::report::TableSpec::Preset { preset }
+                if crate::report::preset(preset).is_none() =>
+            {
+                problems.0.push(cuqds_contract::params::unknown_name(
+                    &format!("tables[{i}].preset"),
+                    "table preset",
+                    preset,
+                    crate::report::PRESETS.iter().copied(),
+                ))
+            }
+            crate::report::TableSpec::Pivot(p) if p.metrics.is_empty() => problems.push(
+                format!("tables[{i}].metrics"),
+                "expected a non-empty list of metric names",
+            ),
+            _ => {}
+        }
+    }
 
     // Every cell as (value per axis, where each value came from).
     let mut assignments: Vec<(Vec<Option<Value>>, Vec<String>)> = Vec::new();
@@ -363,6 +387,7 @@ pub fn parse(source: &str, default_name: &str, base_dir: &Path) -> Result<Experi
         axes,
         cells,
         source: source.to_string(),
+        tables,
     })
 }
 

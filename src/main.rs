@@ -40,6 +40,28 @@ enum Command {
         /// among them so that jobs × threads never exceeds the cores).
         #[arg(long, default_value_t = 1)]
         jobs: usize,
+        /// Run only shard I of N (1-based): a deterministic partition of the training
+        /// groups, so no two shards train the same model. Combine with `cuqds merge`.
+        #[arg(long, value_parser = parse_shard)]
+        shard: Option<(usize, usize)>,
+    },
+    /// Re-render a run's tables (tables.md, tables/*.csv, tables.tex) from its files.
+    Tables { run_dir: PathBuf },
+    /// Compare every metric of a run with a baseline file; exit 1 on regression.
+    Check {
+        run_dir: PathBuf,
+        #[arg(long)]
+        baseline: PathBuf,
+        /// Write the run's metrics as the new baseline (keeping its tolerances).
+        #[arg(long)]
+        update: bool,
+    },
+    /// Combine the outputs of shards of one experiment into one run directory.
+    Merge {
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Check experiment files and report every problem, without running anything.
     Validate {
@@ -114,8 +136,44 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             out,
             resume,
             jobs,
+            shard,
             ..
-        } => run(&config, out, RunFlags { resume, jobs }, progress),
+        } => run(
+            &config,
+            out,
+            RunFlags {
+                resume,
+                jobs,
+                shard,
+            },
+            progress,
+        ),
+        Command::Tables { run_dir } => {
+            let (exp, results) =
+                cuqds::rundir::load_run(&run_dir).map_err(|e| Failure(2, anyhow::anyhow!(e)))?;
+            if results.len() != exp.cells.len() {
+                return Err(Failure(
+                    2,
+                    anyhow::anyhow!(
+                        "{}: {} of {} cells are complete",
+                        run_dir.display(),
+                        results.len(),
+                        exp.cells.len()
+                    ),
+                ));
+            }
+            let md = RunDir::new(run_dir, &exp)
+                .write_summary(&exp, &results)
+                .map_err(RunError::from)?;
+            println!("{md}");
+            Ok(())
+        }
+        Command::Check {
+            run_dir,
+            baseline,
+            update,
+        } => check(&run_dir, &baseline, update),
+        Command::Merge { dirs, out } => merge(&dirs, &out),
         Command::Validate { configs } => validate(&configs),
         Command::Plugins => {
             print!("{}", plugin_listing());
@@ -136,6 +194,124 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
 struct RunFlags {
     resume: bool,
     jobs: usize,
+    shard: Option<(usize, usize)>,
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 2/4")?;
+    let (i, n): (usize, usize) = (
+        i.parse().map_err(|_| "I is not a number")?,
+        n.parse().map_err(|_| "N is not a number")?,
+    );
+    if n == 0 || i == 0 || i > n {
+        return Err(format!("expected 1 <= I <= N, got {i}/{n}"));
+    }
+    Ok((i, n))
+}
+
+fn check(
+    run_dir: &std::path::Path,
+    baseline: &std::path::Path,
+    update: bool,
+) -> Result<(), Failure> {
+    use cuqds::check::{compare, render, Baseline};
+    let bad = |e: String| Failure(2, anyhow::anyhow!(e));
+    let rows = cuqds::report::read_summary(&run_dir.join("summary.parquet")).map_err(bad)?;
+    let existing: Option<Baseline> = match std::fs::read_to_string(baseline) {
+        Ok(t) => Some(
+            serde_yaml::from_str(&t).map_err(|e| bad(format!("{}: {e}", baseline.display())))?,
+        ),
+        Err(_) if update => None,
+        Err(e) => return Err(bad(format!("{}: {e}", baseline.display()))),
+    };
+    if update {
+        let tol = existing.map(|b| b.tolerances).unwrap_or_else(|| {
+            std::iter::once(("default".to_string(), cuqds::check::Tolerance::default())).collect()
+        });
+        let text = serde_yaml::to_string(&Baseline::from_rows(&rows, tol))
+            .map_err(|e| bad(e.to_string()))?;
+        cuqds::output::write_text(baseline, &text).map_err(RunError::from)?;
+        println!("wrote {} ({} cells)", baseline.display(), rows.len());
+        return Ok(());
+    }
+    let b = existing.expect("read above unless updating");
+    let regressions = compare(&rows, &b);
+    if regressions.is_empty() {
+        println!(
+            "{}: no regressions against {} ({} cells)",
+            run_dir.display(),
+            baseline.display(),
+            b.cells.len()
+        );
+        Ok(())
+    } else {
+        println!("{}", render(&regressions));
+        Err(Failure(
+            1,
+            anyhow::anyhow!(
+                "{} regression(s) against {}",
+                regressions.len(),
+                baseline.display()
+            ),
+        ))
+    }
+}
+
+fn merge(dirs: &[PathBuf], out: &std::path::Path) -> Result<(), Failure> {
+    let bad = |e: String| Failure(2, anyhow::anyhow!(e));
+    let mut exp: Option<config::Experiment> = None;
+    let mut results = Vec::new();
+    for d in dirs {
+        let (e, r) = cuqds::rundir::load_run(d).map_err(bad)?;
+        if let Some(first) = &exp {
+            let same = first.cells.len() == e.cells.len()
+                && first
+                    .cells
+                    .iter()
+                    .zip(&e.cells)
+                    .all(|(a, b)| a.id == b.id && a.config == b.config);
+            if !same {
+                return Err(bad(format!(
+                    "{}: not a shard of the same experiment as {}",
+                    d.display(),
+                    dirs[0].display()
+                )));
+            }
+        }
+        for res in r {
+            let from = d.join("cells").join(&res.cell.id);
+            let to = out.join("cells").join(&res.cell.id);
+            std::fs::create_dir_all(&to).map_err(|e| bad(format!("{}: {e}", to.display())))?;
+            for f in ["steps.parquet", "result.json"] {
+                if from.join(f).exists() {
+                    std::fs::copy(from.join(f), to.join(f))
+                        .map_err(|e| bad(format!("{}: {e}", to.join(f).display())))?;
+                }
+            }
+            results.push(res);
+        }
+        exp.get_or_insert(e);
+    }
+    let exp = exp.expect("at least one directory");
+    results.sort_by(|a, b| a.cell.id.cmp(&b.cell.id));
+    results.dedup_by(|a, b| a.cell.id == b.cell.id);
+    let missing: Vec<&str> = exp
+        .cells
+        .iter()
+        .filter(|c| !results.iter().any(|r| r.cell.id == c.id))
+        .map(|c| c.id.as_str())
+        .collect();
+    if !missing.is_empty() {
+        return Err(bad(format!(
+            "cells missing from every shard: {}",
+            missing.join(", ")
+        )));
+    }
+    let sink = RunDir::new(out.to_path_buf(), &exp);
+    sink.write_config(&exp).map_err(RunError::from)?;
+    let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
+    println!("{md}");
+    Ok(())
 }
 
 fn run(
@@ -144,8 +320,19 @@ fn run(
     flags: RunFlags,
     progress: Progress,
 ) -> Result<(), Failure> {
-    let exp = config::load(path)?;
+    let full = config::load(path)?;
+    let mut exp = full.clone();
     let dir = out.unwrap_or_else(|| exp.output_dir());
+    if let Some((i, n)) = flags.shard {
+        let keep: Vec<String> = pipeline::groups(&exp.cells)
+            .into_iter()
+            .enumerate()
+            .filter(|(g, _)| g % n == i - 1)
+            .flat_map(|(_, cells)| cells.into_iter().map(|c| c.id.clone()))
+            .collect();
+        exp.cells.retain(|c| keep.contains(&c.id));
+        progress.note(format!("shard {i}/{n}: {} cell(s)", exp.cells.len()));
+    }
     progress.note(format!(
         "{}: {} cell(s) → {}",
         path.display(),
@@ -154,7 +341,8 @@ fn run(
     ));
     let mut sink = RunDir::new(dir.clone(), &exp);
     sink.resume = flags.resume;
-    sink.write_config(&exp).map_err(RunError::from)?;
+    // The whole experiment's cells, also for a shard: `merge` checks shards against it.
+    sink.write_config(&full).map_err(RunError::from)?;
     let jobs = flags.jobs.max(1);
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())

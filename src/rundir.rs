@@ -54,7 +54,7 @@ impl RunDir {
                 })
             })
             .collect();
-        let doc = serde_json::json!({ "name": exp.name, "axes": exp.axes, "cells": cells });
+        let doc = serde_json::json!({ "name": exp.name, "axes": exp.axes, "tables": exp.tables, "cells": cells });
         let yaml = serde_yaml::to_string(&doc).map_err(|e| OutputError::Format {
             path: self.dir.join("config.yaml"),
             message: e.to_string(),
@@ -112,10 +112,100 @@ impl RunDir {
             &(serde_json::to_string_pretty(&timings).unwrap_or_default() + "\n"),
         )?;
 
-        let md = render_tables(exp, results);
+        let mut md = render_tables(exp, results);
+        let rows = summary_rows(results);
+        let extra = extra_tables(exp, &rows);
+        let mut tex = String::new();
+        for (i, t) in extra.iter().enumerate() {
+            md.push('\n');
+            md.push_str(&t.markdown());
+            output::write_text(
+                &self.dir.join("tables").join(format!("{:02}.csv", i + 1)),
+                &t.csv(),
+            )?;
+            tex.push_str(&t.latex());
+            tex.push('\n');
+        }
+        if !extra.is_empty() {
+            output::write_text(&self.dir.join("tables.tex"), &tex)?;
+        }
         output::write_text(&self.dir.join("tables.md"), &md)?;
         Ok(md)
     }
+}
+
+/// Results as summary rows (the form `summary.parquet` holds).
+pub fn summary_rows(results: &[CellResult]) -> Vec<crate::report::SummaryRow> {
+    results
+        .iter()
+        .map(|r| crate::report::SummaryRow {
+            cell: r.cell.id.clone(),
+            axes: r.cell.axes.clone(),
+            metrics: r.metrics.clone(),
+        })
+        .collect()
+}
+
+/// The config's `tables:` (presets and pivots) that apply to this run.
+pub fn extra_tables(
+    exp: &Experiment,
+    rows: &[crate::report::SummaryRow],
+) -> Vec<crate::report::Table> {
+    use crate::report::{pivot, preset, TableSpec};
+    exp.tables
+        .iter()
+        .filter_map(|t| match t {
+            TableSpec::Preset { preset: name } => preset(name).and_then(|p| pivot(&p, rows)),
+            TableSpec::Pivot(p) => pivot(p, rows),
+        })
+        .collect()
+}
+
+/// Read a run directory back: its resolved cells (`config.yaml`) and the results of
+/// every complete cell (`cells/<id>/result.json`).
+pub fn load_run(dir: &Path) -> Result<(Experiment, Vec<CellResult>), String> {
+    let path = dir.join("config.yaml");
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let doc: serde_json::Value = serde_yaml::from_str(&text)
+        .map_err(|e| format!("{}: not a run configuration: {e}", path.display()))?;
+    let axes: Vec<String> = serde_json::from_value(doc["axes"].clone())
+        .map_err(|e| format!("{}: axes: {e}", path.display()))?;
+    let tables = serde_json::from_value(doc["tables"].clone()).unwrap_or_default();
+    let mut cells = Vec::new();
+    for (i, c) in doc["cells"].as_array().into_iter().flatten().enumerate() {
+        let config = serde_json::from_value(c["config"].clone())
+            .map_err(|e| format!("{}: cells[{i}].config: {e}", path.display()))?;
+        let cell_axes = axes
+            .iter()
+            .map(|a| {
+                (
+                    a.clone(),
+                    c["axes"][a].as_str().unwrap_or_default().to_string(),
+                )
+            })
+            .collect();
+        cells.push(Cell {
+            id: c["id"].as_str().unwrap_or_default().to_string(),
+            axes: cell_axes,
+            config,
+        });
+    }
+    let exp = Experiment {
+        name: doc["name"].as_str().unwrap_or("run").to_string(),
+        file: path.clone(),
+        base_dir: dir.to_path_buf(),
+        axes,
+        cells,
+        source: text,
+        tables,
+    };
+    let rd = RunDir {
+        dir: dir.to_path_buf(),
+        write_steps: false,
+        resume: true,
+    };
+    let results = exp.cells.iter().filter_map(|c| rd.completed(c)).collect();
+    Ok((exp, results))
 }
 
 fn axes_json(c: &Cell) -> serde_json::Map<String, serde_json::Value> {

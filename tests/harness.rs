@@ -20,7 +20,7 @@ fn bad_configs_give_exact_messages() {
     let cases: Vec<(String, String)> = vec![
         (
             format!("{OK_BASE}modle: {{name: constant_velocity}}\n"),
-            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, score, calibrator, train, metrics, output, matrix (did you mean `model`?)".into(),
+            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, score, calibrator, train, metrics, output, tables, matrix (did you mean `model`?)".into(),
         ),
         (
             format!("{OK_BASE}calibrator: {{name: p_contrl}}\n"),
@@ -344,4 +344,136 @@ fn parallel_jobs_give_the_same_summary() {
         std::fs::read_to_string(a.join("summary.json")).unwrap(),
         std::fs::read_to_string(b.join("summary.json")).unwrap()
     );
+}
+
+#[test]
+fn committed_regression_baseline_holds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("reg");
+    let cfg = repo().join("configs/regression.yaml");
+    let o = cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let baseline = repo().join("results/baselines/regression.yaml");
+    let o = cuqds(&[
+        "check",
+        out.to_str().unwrap(),
+        "--baseline",
+        baseline.to_str().unwrap(),
+    ]);
+    assert!(
+        o.status.success(),
+        "metrics regressed against {}:\n{}",
+        baseline.display(),
+        String::from_utf8_lossy(&o.stdout)
+    );
+    // A perturbed baseline is reported as a regression with exit code 1 and a diff.
+    let text = std::fs::read_to_string(&baseline).unwrap();
+    let b: cuqds::check::Baseline = serde_yaml::from_str(&text).unwrap();
+    let mut worse = b.clone();
+    let cr = worse.cells[2].metrics.get_mut("cr").unwrap();
+    *cr = cr.map(|v| v + 0.01);
+    let path = tmp.path().join("worse.yaml");
+    std::fs::write(&path, serde_yaml::to_string(&worse).unwrap()).unwrap();
+    let o = cuqds(&[
+        "check",
+        out.to_str().unwrap(),
+        "--baseline",
+        path.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let diff = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        diff.contains("| cr ") && diff.contains("-1.000e-2"),
+        "{diff}"
+    );
+}
+
+#[test]
+fn shards_merge_into_the_unsharded_summary_and_tables_rerender() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("m.yaml");
+    std::fs::write(
+        &cfg,
+        RESUMABLE.replace("spci, ", "")
+            + "tables:\n  - {preset: cp_vs_pcontrol}\n  - {rows: [estimator], cols: [calibrator], metrics: [cr]}\n",
+    )
+    .unwrap();
+    let full = tmp.path().join("full");
+    assert!(cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        full.to_str().unwrap(),
+        "-q"
+    ])
+    .status
+    .success());
+    let mut shards = Vec::new();
+    for i in 1..=3 {
+        let d = tmp.path().join(format!("s{i}"));
+        let o = cuqds(&[
+            "run",
+            cfg.to_str().unwrap(),
+            "--out",
+            d.to_str().unwrap(),
+            "-q",
+            "--shard",
+            &format!("{i}/3"),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        shards.push(d.to_str().unwrap().to_string());
+    }
+    let merged = tmp.path().join("merged");
+    // Two training groups over three shards: the third is empty, and the first alone
+    // is not enough — the missing cells are named.
+    let o = cuqds(&[
+        "merge",
+        &shards[0],
+        &shards[2],
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cells missing from every shard"));
+    let mut args = vec!["merge"];
+    args.extend(shards.iter().map(String::as_str));
+    args.extend(["--out", merged.to_str().unwrap()]);
+    assert!(cuqds(&args).status.success());
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    assert_eq!(read(&full, "summary.json"), read(&merged, "summary.json"));
+    assert!(merged.join("cells/003/steps.parquet").exists());
+    // Tables re-render from the files alone, identically; the extra tables exist.
+    let before = read(&full, "tables.md");
+    assert!(
+        before.contains("## cr by estimator × calibrator"),
+        "{before}"
+    );
+    assert!(
+        !before.contains("Table 5"),
+        "no gpr cells: the preset does not apply"
+    );
+    assert!(full.join("tables.tex").exists() && full.join("tables/01.csv").exists());
+    std::fs::remove_file(full.join("tables.md")).unwrap();
+    assert!(cuqds(&["tables", full.to_str().unwrap()]).status.success());
+    assert_eq!(before, read(&full, "tables.md"));
+}
+
+#[test]
+fn dry_run_lists_cells_and_groups() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("m.yaml");
+    std::fs::write(&cfg, RESUMABLE).unwrap();
+    let o = cuqds(&["run", cfg.to_str().unwrap(), "--dry-run"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && text.contains("6 cell(s), 2 training/inference group(s)"),
+        "{text}"
+    );
+    assert!(!tmp.path().join("results").exists());
 }

@@ -1,0 +1,149 @@
+tolerances:
+  default:
+    abs: 1e-9
+    rel: 1e-9
+cells:
+- axes:
+    calibrator: none
+    score: box
+  metrics:
+    brier_min_fde_1: 5.479383500326609
+    brier_min_fde_6: 4.1684909175857205
+    coverage_gap: 0.797
+    cr: 0.103
+    cr_q1: 0.176
+    cr_q2: 0.16133333333333333
+    cr_q3: 0.037333333333333336
+    cr_q4: 0.037333333333333336
+    half_width_mean: 1.0
+    half_width_median: 1.0
+    half_width_p90: 1.0
+    infinite_share: 0.0
+    min_ade_1: 2.16839791819031
+    min_ade_6: 1.4869802007011843
+    min_fde_1: 5.479383500326609
+    min_fde_6: 3.489815108550618
+    mr_1: 0.753
+    mr_6: 0.4876666666666667
+    nll: 329.02509999358665
+    nll_raw: 329.02509999358665
+- axes:
+    calibrator: split_cp
+    score: box
+  metrics:
+    brier_min_fde_1: 5.479383500326609
+    brier_min_fde_6: 4.1684909175857205
+    coverage_gap: 0.19766666666666666
+    cr: 0.7023333333333334
+    cr_q1: 0.8893333333333333
+    cr_q2: 0.884
+    cr_q3: 0.5
+    cr_q4: 0.536
+    half_width_mean: 5.298765729268802
+    half_width_median: 5.298765729268922
+    half_width_p90: 5.298765729268922
+    infinite_share: 0.0
+    min_ade_1: 2.16839791819031
+    min_ade_6: 1.4869802007011843
+    min_fde_1: 5.479383500326609
+    min_fde_6: 3.489815108550618
+    mr_1: 0.753
+    mr_6: 0.4876666666666667
+    nll: 164.93969153236588
+    nll_raw: 329.02509999358665
+- axes:
+    calibrator: p_control(beta=0.02)
+    score: box
+  metrics:
+    brier_min_fde_1: 5.479383500326609
+    brier_min_fde_6: 4.1684909175857205
+    coverage_gap: 0.0023333333333332984
+    cr: 0.9023333333333333
+    cr_q1: 0.9533333333333334
+    cr_q2: 0.8413333333333334
+    cr_q3: 0.824
+    cr_q4: 0.9906666666666667
+    half_width_mean: 17.710752408244335
+    half_width_median: 10.018366212057673
+    half_width_p90: 41.39375985391428
+    infinite_share: 0.0
+    min_ade_1: 2.16839791819031
+    min_ade_6: 1.4869802007011843
+    min_fde_1: 5.479383500326609
+    min_fde_6: 3.489815108550618
+    mr_1: 0.753
+    mr_6: 0.4876666666666667
+    nll: 209.66814193847844
+    nll_raw: 329.02509999358665
+- axes:
+    calibrator: none
+    score: tube
+  metrics:
+    brier_min_fde_1: 5.479383500326609
+    brier_min_fde_6: 4.1684909175857205
+    coverage_gap: 0.8130000000000001
+    cr: 0.087
+    cr_q1: 0.148
+    cr_q2: 0.13866666666666666
+    cr_q3: 0.032
+    cr_q4: 0.029333333333333333
+    half_width_mean: 1.0
+    half_width_median: 1.0
+    half_width_p90: 1.0
+    infinite_share: 0.0
+    min_ade_1: 2.16839791819031
+    min_ade_6: 1.4869802007011843
+    min_fde_1: 5.479383500326609
+    min_fde_6: 3.489815108550618
+    mr_1: 0.753
+    mr_6: 0.4876666666666667
+    nll: 329.02509999358665
+    nll_raw: 329.02509999358665
+- axes:
+    calibrator: split_cp
+    score: tube
+  metrics:
+    brier_min_fde_1: 5.479383500326609
+    brier_min_fde_6: 4.1684909175857205
+    coverage_gap: 0.20800000000000007
+    cr: 0.692
+    cr_q1: 0.8853333333333333
+    cr_q2: 0.8826666666666667
+    cr_q3: 0.48133333333333334
+    cr_q4: 0.5186666666666667
+    half_width_mean: 5.770008036448766
+    half_width_median: 5.770008036449085
+    half_width_p90: 5.770008036449085
+    infinite_share: 0.0
+    min_ade_1: 2.16839791819031
+    min_ade_6: 1.4869802007011843
+    min_fde_1: 5.479383500326609
+    min_fde_6: 3.489815108550618
+    mr_1: 0.753
+    mr_6: 0.4876666666666667
+    nll: 168.52334003274422
+    nll_raw: 329.02509999358665
+- axes:
+    calibrator: p_control(beta=0.02)
+    score: tube
+  metrics:
+    brier_min_fde_1: 5.479383500326609
+    brier_min_fde_6: 4.1684909175857205
+    coverage_gap: 0.0076666666666665995
+    cr: 0.9076666666666666
+    cr_q1: 0.9573333333333334
+    cr_q2: 0.8306666666666667
+    cr_q3: 0.86
+    cr_q4: 0.9826666666666667
+    half_width_mean: 16.68772451196094
+    half_width_median: 11.39540985896267
+    half_width_p90: 34.804513759786055
+    infinite_share: 0.0
+    min_ade_1: 2.16839791819031
+    min_ade_6: 1.4869802007011843
+    min_fde_1: 5.479383500326609
+    min_fde_6: 3.489815108550618
+    mr_1: 0.753
+    mr_6: 0.4876666666666667
+    nll: 211.25530260078634
+    nll_raw: 329.02509999358665

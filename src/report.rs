@@ -1,0 +1,432 @@
+//! Tables from a run's summary (SPEC §8): the paper's five tables as presets, a
+//! generic pivot (rows and columns from axes, chosen metrics, mean ± std over the
+//! remaining axes such as seeds), and Markdown / CSV / LaTeX (booktabs) rendering.
+//! Everything here works from [`SummaryRow`]s, so `cuqds tables RUN_DIR` re-renders
+//! from `summary.parquet` without rerunning, and new plugins need no code here.
+use crate::metrics::Metrics;
+use crate::tables::fmt_metric;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// One cell of a run's summary.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SummaryRow {
+    pub cell: String,
+    pub axes: Vec<(String, String)>,
+    pub metrics: Metrics,
+}
+
+impl SummaryRow {
+    pub fn axis(&self, name: &str) -> Option<&str> {
+        self.axes
+            .iter()
+            .find(|(a, _)| a == name)
+            .map(|(_, v)| v.as_str())
+    }
+}
+
+/// A pivot table: `rows` × `cols` axes, one column group per metric.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Pivot {
+    pub title: String,
+    pub rows: Vec<String>,
+    pub cols: Vec<String>,
+    pub metrics: Vec<String>,
+    /// Keep cells whose axis value (or its plugin name, the part before `(`) is one of
+    /// the listed values.
+    #[serde(rename = "where")]
+    pub filter: BTreeMap<String, Vec<String>>,
+}
+
+/// A table request in a config's `tables:` list.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum TableSpec {
+    Preset { preset: String },
+    Pivot(Pivot),
+}
+
+pub const PRESETS: &[&str] = &[
+    "accuracy",
+    "nll_cr",
+    "uc",
+    "gpr_vs_direct",
+    "cp_vs_pcontrol",
+];
+
+fn accuracy_metrics() -> Vec<String> {
+    [
+        "min_ade_6",
+        "min_fde_6",
+        "mr_6",
+        "min_ade_1",
+        "min_fde_1",
+        "mr_1",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn strs(v: &[&str]) -> Vec<String> {
+    v.iter().map(|s| s.to_string()).collect()
+}
+
+/// The paper's tables (SPEC §8) as pivots over the axes `model`, `estimator`,
+/// `calibrator` (each used only where the run has it).
+pub fn preset(name: &str) -> Option<Pivot> {
+    let mut filter = BTreeMap::new();
+    let p = match name {
+        "accuracy" => {
+            filter.insert("estimator".into(), strs(&["none", "spci", "gpr"]));
+            Pivot {
+                title: "Table 1 — accuracy: base vs +SPCI vs +CUQDS".into(),
+                rows: strs(&["model"]),
+                cols: strs(&["estimator"]),
+                metrics: accuracy_metrics(),
+                filter,
+            }
+        }
+        "nll_cr" => {
+            filter.insert("estimator".into(), strs(&["spci", "gpr"]));
+            filter.insert("calibrator".into(), strs(&["p_control"]));
+            Pivot {
+                title: "Table 2 — NLL and CR: +SPCI vs +CUQDS (P-control)".into(),
+                rows: strs(&["model"]),
+                cols: strs(&["estimator"]),
+                metrics: strs(&["nll", "cr"]),
+                filter,
+            }
+        }
+        "uc" => {
+            filter.insert("estimator".into(), strs(&["gpr"]));
+            filter.insert("calibrator".into(), strs(&["none", "p_control"]));
+            Pivot {
+                title: "Table 3 — CR with vs without the calibrator (UC), +CUQDS".into(),
+                rows: strs(&["model"]),
+                cols: strs(&["calibrator"]),
+                metrics: strs(&["cr"]),
+                filter,
+            }
+        }
+        "gpr_vs_direct" => {
+            filter.insert("estimator".into(), strs(&["gpr", "direct"]));
+            Pivot {
+                title: "Table 4 — GPR vs direct modelling (accuracy)".into(),
+                rows: strs(&["model"]),
+                cols: strs(&["estimator"]),
+                metrics: accuracy_metrics(),
+                filter,
+            }
+        }
+        "cp_vs_pcontrol" => {
+            filter.insert("estimator".into(), strs(&["gpr"]));
+            filter.insert("calibrator".into(), strs(&["split_cp", "p_control"]));
+            Pivot {
+                title: "Table 5 — split CP vs P-control (CR), +CUQDS".into(),
+                rows: strs(&["model"]),
+                cols: strs(&["calibrator"]),
+                metrics: strs(&["cr"]),
+                filter,
+            }
+        }
+        _ => return None,
+    };
+    Some(p)
+}
+
+/// The plugin name of an axis label: `p_control(beta=0.1)` → `p_control`.
+fn plugin_name(label: &str) -> &str {
+    label.split('(').next().unwrap_or(label)
+}
+
+/// A rendered table: header and string cells.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Table {
+    pub title: String,
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<String>>,
+}
+
+fn mean_std(v: &[f64]) -> (f64, Option<f64>) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    if v.len() < 2 || !mean.is_finite() {
+        return (mean, None);
+    }
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, Some(var.sqrt()))
+}
+
+/// Evaluate a pivot. Axes the run does not have are dropped from rows/cols/filters;
+/// `None` when no cell is left or no metric is present.
+pub fn pivot(p: &Pivot, rows: &[SummaryRow]) -> Option<Table> {
+    let has_axis = |a: &str| rows.iter().any(|r| r.axis(a).is_some());
+    let row_axes: Vec<&String> = p.rows.iter().filter(|a| has_axis(a)).collect();
+    let col_axes: Vec<&String> = p.cols.iter().filter(|a| has_axis(a)).collect();
+    let kept: Vec<&SummaryRow> = rows
+        .iter()
+        .filter(|r| {
+            p.filter.iter().all(|(axis, allowed)| match r.axis(axis) {
+                None => true,
+                Some(v) => allowed.iter().any(|a| a == v || a == plugin_name(v)),
+            })
+        })
+        .collect();
+    let metrics: Vec<&String> = p
+        .metrics
+        .iter()
+        .filter(|m| {
+            kept.iter()
+                .any(|r| r.metrics.0.iter().any(|(n, _)| n == *m))
+        })
+        .collect();
+    if kept.is_empty() || metrics.is_empty() {
+        return None;
+    }
+    let key = |r: &SummaryRow, axes: &[&String]| -> Vec<String> {
+        axes.iter()
+            .map(|a| r.axis(a).unwrap_or("–").to_string())
+            .collect()
+    };
+    let mut row_keys: Vec<Vec<String>> = Vec::new();
+    let mut col_keys: Vec<Vec<String>> = Vec::new();
+    for r in &kept {
+        let (rk, ck) = (key(r, &row_axes), key(r, &col_axes));
+        if !row_keys.contains(&rk) {
+            row_keys.push(rk);
+        }
+        if !col_keys.contains(&ck) {
+            col_keys.push(ck);
+        }
+    }
+    let mut header: Vec<String> = if row_axes.is_empty() {
+        vec!["".into()]
+    } else {
+        row_axes.iter().map(|a| a.to_string()).collect()
+    };
+    for m in &metrics {
+        for ck in &col_keys {
+            header.push(if ck.is_empty() {
+                m.to_string()
+            } else {
+                format!("{m} [{}]", ck.join(", "))
+            });
+        }
+    }
+    let mut out = Vec::new();
+    for rk in &row_keys {
+        let mut line = if rk.is_empty() {
+            vec!["all".to_string()]
+        } else {
+            rk.clone()
+        };
+        for m in &metrics {
+            for ck in &col_keys {
+                let vals: Vec<f64> = kept
+                    .iter()
+                    .filter(|r| key(r, &row_axes) == *rk && key(r, &col_axes) == *ck)
+                    .filter_map(|r| r.metrics.get(m))
+                    .collect();
+                line.push(if vals.is_empty() {
+                    "–".into()
+                } else {
+                    match mean_std(&vals) {
+                        (mean, Some(sd)) => {
+                            format!("{} ± {}", fmt_metric(Some(mean)), fmt_metric(Some(sd)))
+                        }
+                        (mean, None) => fmt_metric(Some(mean)),
+                    }
+                });
+            }
+        }
+        out.push(line);
+    }
+    let title = if p.title.is_empty() {
+        let mut t = metrics
+            .iter()
+            .map(|m| m.as_str())
+            .collect::<Vec<_>>()
+            .join(", ");
+        let by: Vec<&str> = row_axes
+            .iter()
+            .chain(&col_axes)
+            .map(|a| a.as_str())
+            .collect();
+        if !by.is_empty() {
+            t.push_str(&format!(" by {}", by.join(" × ")));
+        }
+        t
+    } else {
+        p.title.clone()
+    };
+    Some(Table {
+        title,
+        header,
+        rows: out,
+    })
+}
+
+impl Table {
+    pub fn markdown(&self) -> String {
+        let mut b = tabled::builder::Builder::default();
+        b.push_record(self.header.clone());
+        for r in &self.rows {
+            b.push_record(r.clone());
+        }
+        format!(
+            "## {}\n\n{}\n",
+            self.title,
+            b.build().with(tabled::settings::Style::markdown())
+        )
+    }
+
+    pub fn csv(&self) -> String {
+        let esc = |s: &str| {
+            if s.contains([',', '"', '\n']) {
+                format!("\"{}\"", s.replace('"', "\"\""))
+            } else {
+                s.to_string()
+            }
+        };
+        let mut out = String::new();
+        for r in std::iter::once(&self.header).chain(&self.rows) {
+            out.push_str(&r.iter().map(|c| esc(c)).collect::<Vec<_>>().join(","));
+            out.push('\n');
+        }
+        out
+    }
+
+    /// A LaTeX `booktabs` table.
+    pub fn latex(&self) -> String {
+        let esc = |s: &str| {
+            s.replace('\\', "\\textbackslash{}")
+                .replace('_', "\\_")
+                .replace('%', "\\%")
+                .replace('&', "\\&")
+                .replace('#', "\\#")
+                .replace('±', "$\\pm$")
+                .replace('–', "--")
+        };
+        let mut out = format!(
+            "% {}\n\\begin{{tabular}}{{l{}}}\n\\toprule\n",
+            self.title,
+            "r".repeat(self.header.len().saturating_sub(1))
+        );
+        out.push_str(
+            &self
+                .header
+                .iter()
+                .map(|h| esc(h))
+                .collect::<Vec<_>>()
+                .join(" & "),
+        );
+        out.push_str(" \\\\\n\\midrule\n");
+        for r in &self.rows {
+            out.push_str(&r.iter().map(|c| esc(c)).collect::<Vec<_>>().join(" & "));
+            out.push_str(" \\\\\n");
+        }
+        out.push_str("\\bottomrule\n\\end{tabular}\n");
+        out
+    }
+}
+
+/// Read `summary.parquet` back into rows: string columns other than `cell` are axes,
+/// float columns are metrics (null = not applicable).
+pub fn read_summary(path: &std::path::Path) -> Result<Vec<SummaryRow>, String> {
+    use arrow::array::{Array, Float64Array, StringArray};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| format!("{}: not a readable Parquet file: {e}", path.display()))?;
+    let mut out = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(|e| format!("{}: {e}", path.display()))?;
+        let schema = batch.schema();
+        let cell = batch
+            .column_by_name("cell")
+            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+            .ok_or_else(|| format!("{}: no string column `cell`", path.display()))?;
+        for i in 0..batch.num_rows() {
+            let mut row = SummaryRow {
+                cell: cell.value(i).to_string(),
+                axes: Vec::new(),
+                metrics: Metrics::default(),
+            };
+            for (f, col) in schema.fields().iter().zip(batch.columns()) {
+                if f.name() == "cell" {
+                    continue;
+                }
+                if let Some(s) = col.as_any().downcast_ref::<StringArray>() {
+                    row.axes.push((f.name().clone(), s.value(i).to_string()));
+                } else if let Some(x) = col.as_any().downcast_ref::<Float64Array>() {
+                    row.metrics
+                        .push(f.name().clone(), (!x.is_null(i)).then(|| x.value(i)));
+                }
+            }
+            out.push(row);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(model: &str, est: &str, cal: &str, seed: &str, cr: f64) -> SummaryRow {
+        SummaryRow {
+            cell: String::new(),
+            axes: vec![
+                ("model".into(), model.into()),
+                ("estimator".into(), est.into()),
+                ("calibrator".into(), cal.into()),
+                ("seed".into(), seed.into()),
+            ],
+            metrics: Metrics(vec![("cr".into(), Some(cr)), ("nll".into(), None)]),
+        }
+    }
+
+    #[test]
+    fn pivot_means_over_seeds_and_filters_by_plugin_name() {
+        let rows = vec![
+            row("mlp", "gpr", "split_cp", "1", 0.8),
+            row("mlp", "gpr", "split_cp", "2", 0.6),
+            row("mlp", "gpr", "p_control(beta=0.1)", "1", 0.9),
+            row("mlp", "gpr", "p_control(beta=0.1)", "2", 0.9),
+            row("mlp", "spci", "p_control(beta=0.1)", "1", 0.5),
+        ];
+        let t = pivot(&preset("cp_vs_pcontrol").unwrap(), &rows).unwrap();
+        assert_eq!(
+            t.header,
+            vec!["model", "cr [split_cp]", "cr [p_control(beta=0.1)]"]
+        );
+        assert_eq!(
+            t.rows,
+            vec![vec![
+                "mlp".to_string(),
+                "0.7000 ± 0.1414".into(),
+                "0.9000 ± 0.0000".into()
+            ]]
+        );
+        assert!(t.latex().contains("\\toprule") && t.latex().contains("$\\pm$"));
+        assert_eq!(t.csv().lines().count(), 2);
+        // Table 4 needs a `direct` estimator: absent here, so nothing is produced.
+        assert!(pivot(&preset("gpr_vs_direct").unwrap(), &rows).is_none());
+    }
+
+    #[test]
+    fn table_specs_parse_from_yaml() {
+        let specs: Vec<TableSpec> =
+            serde_yaml::from_str("[{preset: accuracy}, {rows: [calibrator], metrics: [cr]}]")
+                .unwrap();
+        assert_eq!(
+            specs[0],
+            TableSpec::Preset {
+                preset: "accuracy".into()
+            }
+        );
+        assert!(matches!(&specs[1], TableSpec::Pivot(p) if p.rows == ["calibrator"]));
+    }
+}
