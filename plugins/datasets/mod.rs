@@ -3,7 +3,11 @@ use cuqds_contract::Dataset;
 
 cuqds_contract::registry!(pub static DATASETS: "dataset", dyn Dataset = [
     synthetic,
+    eth_ucy,
 ]);
+
+/// Parsing, splitting and assembling helpers shared by the file-based loaders.
+pub mod loader;
 
 /// Coordinate frame of samples (SPEC §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
