@@ -3,6 +3,7 @@ use cuqds_contract::Dataset;
 
 cuqds_contract::registry!(pub static DATASETS: "dataset", dyn Dataset = [
     synthetic,
+    argoverse1,
     eth_ucy,
 ]);
 
