@@ -4,6 +4,7 @@ use cuqds_contract::Dataset;
 cuqds_contract::registry!(pub static DATASETS: "dataset", dyn Dataset = [
     synthetic,
     argoverse1,
+    argoverse2,
     eth_ucy,
 ]);
 
