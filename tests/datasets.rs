@@ -1,0 +1,207 @@
+//! Real-data tests of the dataset loaders on the shipped samples in `../shared/data`
+//! (override with `CUQDS_DATA`). Without the data these tests print why they skip;
+//! with the `CI` environment variable set, missing data is a failure.
+use cuqds::config;
+use cuqds::contract::{BuildCtx, Dataset, PluginSpec, Splits, Trajectories, D};
+use cuqds::plugins::DATASETS;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+fn data_root() -> PathBuf {
+    std::env::var_os("CUQDS_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+}
+
+/// The data folder `sub`, or `None` (test skipped) when it is missing outside CI.
+fn data(sub: &str) -> Option<PathBuf> {
+    let p = data_root().join(sub);
+    if p.is_dir() {
+        return Some(p);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("CI is set but the real data folder {} is missing", p.display());
+    }
+    eprintln!("SKIPPED: {} is missing (set CUQDS_DATA or provide ../shared/data)", p.display());
+    None
+}
+
+fn build(name: &str, params: &str) -> Box<dyn Dataset> {
+    let ctx = BuildCtx {
+        path: "dataset".into(),
+        alpha: 0.1,
+        seed: 0,
+        base_dir: Path::new("/"),
+    };
+    let spec = PluginSpec {
+        name: name.into(),
+        params: serde_yaml::from_str(params).unwrap(),
+    };
+    DATASETS.build(&spec, &ctx).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn check_split(t: &Trajectories) {
+    t.validate().unwrap();
+    assert!(!t.is_empty());
+    assert!(t.timestamp.windows(2).all(|w| w[0] <= w[1]), "stream order");
+    // Agent-centric: the last observed point of every sample is the origin.
+    for i in 0..t.len() {
+        let h = t.history_of(i);
+        assert_eq!(&h[(t.obs_len - 1) * D..], &[0.0, 0.0]);
+    }
+}
+
+fn skipped(s: &Splits) -> HashMap<String, usize> {
+    s.info.skipped.iter().cloned().collect()
+}
+
+#[test]
+fn argoverse1_all_shipped_files() {
+    let Some(root) = data("argoverse1_sample") else { return };
+    let ds = build(
+        "argoverse1",
+        &format!("{{root: '{}', split: {{kind: time, train: 0.6, val: 0.2, test: 0.2}}}}", root.display()),
+    );
+    let s = ds.load().unwrap();
+    for t in [&s.train, &s.val, &s.test] {
+        check_split(t);
+        assert_eq!((t.obs_len, t.pred_len), (20, 30));
+    }
+    // 150 real sequences; the 2-timestamp API fixture is skipped and counted.
+    assert_eq!(s.train.len() + s.val.len() + s.test.len(), 150);
+    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (90, 30, 30));
+    assert_eq!(skipped(&s)["sequences whose AGENT track is shorter than 50 steps"], 1);
+    assert!(s.info.protocol.contains("151 sequences: 81 MIA, 70 PIT"), "{}", s.info.protocol);
+    // Time split: train ends before validation starts, which ends before test.
+    assert!(s.train.timestamp.last() <= s.val.timestamp.first());
+    assert!(s.val.timestamp.last() <= s.test.timestamp.first());
+    // Sequence 4791 (MIA, 60 tracks): neighbours present and masked.
+    let all: Vec<&Trajectories> = vec![&s.train, &s.val, &s.test];
+    let (t, i) = all
+        .iter()
+        .find_map(|t| t.ids.iter().position(|&id| id == 4791).map(|i| (*t, i)))
+        .expect("sequence 4791 loaded");
+    assert_eq!(t.scene_name(i), "MIA");
+    let nb = t.neighbours.as_ref().unwrap();
+    assert_eq!(nb.max, 10);
+    assert!(nb.mask[i * 10..(i + 1) * 10].iter().all(|&m| m));
+    // Agents move: the 3 s future of a real sequence is not all at the origin.
+    let fde = |t: &Trajectories, i: usize| {
+        let f = t.future_of(i);
+        f[f.len() - 2].hypot(f[f.len() - 1])
+    };
+    assert!(fde(t, i) > 1.0);
+}
+
+#[test]
+fn argoverse1_city_shift() {
+    let Some(root) = data("argoverse1_sample/extra_sequences/data") else { return };
+    let ds = build(
+        "argoverse1",
+        &format!(
+            "{{root: '{}', split: {{kind: city, train: [MIA], test: [PIT], val_fraction: 0.25}}}}",
+            root.display()
+        ),
+    );
+    let s = ds.load().unwrap();
+    for t in [&s.train, &s.val, &s.test] {
+        check_split(t);
+    }
+    // SOURCE.md: 77 MIA / 68 PIT sequences.
+    assert_eq!(s.train.len() + s.val.len(), 77);
+    assert_eq!(s.val.len(), 19);
+    assert_eq!(s.test.len(), 68);
+    assert_eq!(s.train.scene_names, vec!["MIA"]);
+    assert_eq!(s.test.scene_names, vec!["PIT"]);
+    assert!(s.train.timestamp.last() <= s.val.timestamp.first());
+}
+
+#[test]
+fn argoverse2_shipped_scenario() {
+    let Some(root) = data("av2_sample") else { return };
+    // The focal track has all 110 timesteps: sliding windows of 50 with stride 10 start
+    // at 0, 10, …, 60 → 7 samples, split 5 / 1 / 1 in time order.
+    let ds = build(
+        "argoverse2",
+        &format!("{{root: '{}', obs_len: 20, pred_len: 30, stride: 10}}", root.display()),
+    );
+    let s = ds.load().unwrap();
+    for t in [&s.train, &s.val, &s.test] {
+        check_split(t);
+        assert_eq!(t.scene_names, vec!["austin"]);
+    }
+    assert_eq!((s.train.len(), s.val.len(), s.test.len()), (5, 1, 1));
+    assert!(s.train.timestamp.last() < s.val.timestamp.first());
+    // All tracks: more samples; tracks not covering a window are skipped and counted.
+    let ds = build(
+        "argoverse2",
+        &format!("{{root: '{}', obs_len: 20, pred_len: 30, stride: 10, agents: all}}", root.display()),
+    );
+    let s = ds.load().unwrap();
+    let n = s.train.len() + s.val.len() + s.test.len();
+    let sk = skipped(&s);
+    let not_covering = sk
+        .get("tracks not covering the 50-step window (history + future)")
+        .copied()
+        .unwrap_or(0);
+    // 58 tracks × 7 windows, each either a sample or counted as skipped.
+    assert_eq!(n + not_covering, 58 * 7, "{sk:?}");
+    assert!(n > 7);
+    // The standard AV2 window (50 observed, 60 future) on the focal track alone is one
+    // sample: too few for three splits, which is reported as an error.
+    let ds = build("argoverse2", &format!("{{root: '{}'}}", root.display()));
+    let e = ds.load().unwrap_err().to_string();
+    assert!(e.contains("split is empty"), "{e}");
+}
+
+#[test]
+fn eth_ucy_five_leave_one_out_splits() {
+    let Some(root) = data("eth_ucy/raw") else { return };
+    let test_files: [(&str, &[&str]); 5] = [
+        ("eth", &["biwi_eth"]),
+        ("hotel", &["biwi_hotel"]),
+        ("univ", &["students001", "students003"]),
+        ("zara1", &["crowds_zara01"]),
+        ("zara2", &["crowds_zara02"]),
+    ];
+    for (scene, files) in test_files {
+        let ds = build("eth_ucy", &format!("{{root: '{}', scene: {scene}}}", root.display()));
+        let s = ds.load().unwrap();
+        for t in [&s.train, &s.val, &s.test] {
+            check_split(t);
+            assert_eq!((t.obs_len, t.pred_len, t.dt), (8, 12, 0.4));
+        }
+        assert_eq!(s.test.scene_names, files.to_vec(), "{scene}");
+        // Leave one out: the held-out files are not in training.
+        for f in files {
+            assert!(!s.train.scene_names.iter().any(|n| n.starts_with(f)), "{scene}");
+        }
+        assert!(s.train.len() > s.test.len() || scene == "univ", "{scene}");
+        assert!(s.info.protocol.contains("Social-GAN windowing"), "{}", s.info.protocol);
+        // Every sample of a kept window has at least one neighbour (windows have ≥ 2).
+        let nb = s.test.neighbours.as_ref().unwrap();
+        for i in 0..s.test.len() {
+            assert!(nb.mask[i * nb.max], "{scene} sample {i} has no neighbour");
+        }
+        eprintln!(
+            "{scene}: {} / {} / {} samples; skipped {:?}",
+            s.train.len(),
+            s.val.len(),
+            s.test.len(),
+            s.info.skipped
+        );
+    }
+}
+
+#[test]
+fn shipped_configs_validate() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    for (name, cells) in [
+        ("argoverse1-city-shift.yaml", 3),
+        ("eth-ucy.yaml", 15),
+        ("argoverse2.yaml", 3),
+    ] {
+        let e = config::load(&dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(e.cells.len(), cells, "{name}");
+    }
+}
