@@ -8,6 +8,8 @@ use cuqds::rundir::RunDir;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod evaluate;
+
 #[derive(Parser)]
 #[command(
     name = "cuqds",
@@ -40,6 +42,34 @@ enum Command {
     Plugins,
     /// Show the libtorch setup (version check, CUDA).
     Info,
+    /// Score external predictions (CSV or Parquet) with the Argoverse rules; see
+    /// docs/evaluate.md for the format.
+    Evaluate(EvaluateArgs),
+}
+
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("truth_source").required(true).args(["truth", "config"])))]
+struct EvaluateArgs {
+    /// Predictions: `sample_id, mode, step, x, y[, probability]`, one row per point.
+    predictions: PathBuf,
+    /// Ground truth file: `sample_id, step, x, y`.
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Ground truth from the dataset of this experiment config.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Split of the config's dataset: train, val or test.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// k values (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,6")]
+    k: Vec<usize>,
+    /// Miss threshold on minFDE, metres (strict `>`).
+    #[arg(long, default_value_t = 2.0)]
+    miss_threshold: f64,
+    /// JSON output (default: the predictions' path with extension `.metrics.json`).
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 /// A failure and the exit code it maps to.
@@ -77,6 +107,7 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             print!("{}", plugin_listing());
             Ok(())
         }
+        Command::Evaluate(args) => run_evaluate(args),
         Command::Info => {
             println!("cuqds {}", env!("CARGO_PKG_VERSION"));
             println!(
@@ -104,6 +135,34 @@ fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Resu
     let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
     println!("{md}");
     progress.note(format!("results in {}", dir.display()));
+    Ok(())
+}
+
+fn run_evaluate(a: EvaluateArgs) -> Result<(), Failure> {
+    let fail = |e: evaluate::EvalError| Failure(e.exit_code(), e.into());
+    if a.k.is_empty() || a.k.contains(&0) {
+        return Err(Failure(2, anyhow::anyhow!("--k needs k values >= 1")));
+    }
+    let truth = match (&a.truth, &a.config) {
+        (Some(t), _) => evaluate::truth_from_file(t),
+        (None, Some(c)) => evaluate::truth_from_config(c, &a.split),
+        (None, None) => unreachable!("clap requires one truth source"),
+    }
+    .map_err(fail)?;
+    let report = evaluate::evaluate(&a.predictions, &truth, &a.k, a.miss_threshold).map_err(fail)?;
+    let out = a
+        .out
+        .unwrap_or_else(|| a.predictions.with_extension("metrics.json"));
+    let json = serde_json::to_string_pretty(&report.json()).map_err(|e| Failure(1, e.into()))?;
+    cuqds::output::write_text(&out, &(json + "\n")).map_err(|e| Failure(1, e.into()))?;
+    println!(
+        "{} samples (up to {} modes, probabilities: {})\n\n{}",
+        report.samples,
+        report.max_modes,
+        if report.probabilities { "yes" } else { "no" },
+        report.markdown()
+    );
+    eprintln!("metrics written to {}", out.display());
     Ok(())
 }
 

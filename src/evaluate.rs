@@ -1,0 +1,533 @@
+//! `cuqds evaluate`: score external predictions with the Argoverse rules of SPEC §7.
+//!
+//! Predictions are a long table (CSV with a header, or Parquet), one row per
+//! (sample, mode, future step): `sample_id, mode, step, x, y` and optionally
+//! `probability` (the same value on every row of a mode). Ground truth is either a
+//! second table `sample_id, step, x, y`, or a split of the dataset of an experiment
+//! config (then in that dataset's `frame`). Every truth sample needs predictions and
+//! every predicted sample needs a truth; steps must be 0..J-1, each once. The format
+//! is documented in `docs/evaluate.md`.
+//!
+//! Without probabilities every mode counts as equally likely, so the first k modes
+//! (in mode-index order) are the top k, and brier-minFDE is not reported (it would
+//! only measure 1/k).
+use cuqds::metrics::{self, Metrics, StepAccuracy};
+use arrow::array::{Array, Float64Array, UInt64Array};
+use arrow::datatypes::DataType;
+use cuqds_contract::{Predictions, D};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// Bad input: names the file, the line or row, and the reason.
+    #[error("{file}{}: {reason}", location.as_ref().map(|l| format!(":{l}")).unwrap_or_default())]
+    Input {
+        file: String,
+        location: Option<String>,
+        reason: String,
+    },
+    #[error("{0}")]
+    Config(#[from] cuqds::config::ConfigError),
+    #[error("{0}")]
+    Plugin(#[from] cuqds_contract::PluginError),
+    #[error("{0}")]
+    Output(#[from] cuqds::output::OutputError),
+}
+
+impl EvalError {
+    /// 2 for bad input or configuration, 1 for failures at run time.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            EvalError::Input { .. } | EvalError::Config(_) => 2,
+            EvalError::Plugin(e) if e.is_bad_input() => 2,
+            _ => 1,
+        }
+    }
+}
+
+fn input(file: &Path, location: Option<String>, reason: impl Into<String>) -> EvalError {
+    EvalError::Input {
+        file: file.display().to_string(),
+        location,
+        reason: reason.into(),
+    }
+}
+
+/// A table read from CSV or Parquet: `sample_id` as u64, every other column as f64.
+struct Table {
+    path: PathBuf,
+    ids: Vec<u64>,
+    columns: HashMap<String, Vec<f64>>,
+    /// CSV: `line N` of row i is `first_line + i`-th data line; Parquet: `row i+1`.
+    csv_lines: Option<Vec<usize>>,
+}
+
+impl Table {
+    fn at(&self, i: usize) -> Option<String> {
+        Some(match &self.csv_lines {
+            Some(l) => format!("line {}", l[i]),
+            None => format!("row {}", i + 1),
+        })
+    }
+    fn col(&self, name: &str) -> Result<&[f64], EvalError> {
+        self.columns
+            .get(name)
+            .map(Vec::as_slice)
+            .ok_or_else(|| input(&self.path, None, format!("missing column `{name}`")))
+    }
+    fn len(&self) -> usize {
+        self.ids.len()
+    }
+}
+
+fn is_parquet(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("parquet") || e.eq_ignore_ascii_case("pq"))
+}
+
+/// Read the columns `wanted` (all required except those in `optional`).
+fn read_table(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, EvalError> {
+    let t = if is_parquet(path) {
+        read_parquet(path, wanted, optional)?
+    } else {
+        read_csv(path, wanted, optional)?
+    };
+    if t.len() == 0 {
+        return Err(input(path, None, "the table has no rows"));
+    }
+    Ok(t)
+}
+
+fn read_csv(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, EvalError> {
+    let text = std::fs::read_to_string(path).map_err(|e| input(path, None, format!("cannot read: {e}")))?;
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let (_, header) = lines
+        .next()
+        .ok_or_else(|| input(path, Some("line 1".into()), "empty file: no header"))?;
+    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    let mut at: Vec<(String, usize)> = Vec::new();
+    for name in wanted {
+        match cols.iter().position(|c| c == name) {
+            Some(k) => at.push((name.to_string(), k)),
+            None if optional.contains(name) => {}
+            None => {
+                return Err(input(
+                    path,
+                    Some("line 1".into()),
+                    format!("the header lacks column `{name}` (found `{header}`)"),
+                ))
+            }
+        }
+    }
+    let id_col = at.iter().find(|(n, _)| n == "sample_id").map(|x| x.1);
+    let mut t = Table {
+        path: path.to_path_buf(),
+        ids: Vec::new(),
+        columns: at.iter().filter(|(n, _)| n != "sample_id").map(|(n, _)| (n.clone(), Vec::new())).collect(),
+        csv_lines: Some(Vec::new()),
+    };
+    for (i, line) in lines {
+        let ln = i + 1;
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.len() != cols.len() {
+            return Err(input(path, Some(format!("line {ln}")), format!("expected {} fields, found {}", cols.len(), f.len())));
+        }
+        for (name, k) in &at {
+            if Some(*k) == id_col {
+                let id = f[*k].parse::<u64>().map_err(|_| {
+                    input(path, Some(format!("line {ln}")), format!("sample_id is not a non-negative integer: `{}`", f[*k]))
+                })?;
+                t.ids.push(id);
+            } else {
+                let v = f[*k].parse::<f64>().map_err(|_| {
+                    input(path, Some(format!("line {ln}")), format!("{name} is not a number: `{}`", f[*k]))
+                })?;
+                t.columns.get_mut(name).expect("column").push(v);
+            }
+        }
+        t.csv_lines.as_mut().expect("csv").push(ln);
+    }
+    Ok(t)
+}
+
+fn read_parquet(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, EvalError> {
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let f = std::fs::File::open(path).map_err(|e| input(path, None, format!("cannot open: {e}")))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.build())
+        .map_err(|e| input(path, None, format!("not a readable parquet file: {e}")))?;
+    let mut t = Table {
+        path: path.to_path_buf(),
+        ids: Vec::new(),
+        columns: HashMap::new(),
+        csv_lines: None,
+    };
+    let mut row0 = 0;
+    for batch in reader {
+        let batch = batch.map_err(|e| input(path, Some(format!("row {}", row0 + 1)), format!("corrupt parquet data: {e}")))?;
+        for name in wanted {
+            let Some(col) = batch.column_by_name(name) else {
+                if optional.contains(name) {
+                    continue;
+                }
+                return Err(input(path, None, format!("missing column `{name}`")));
+            };
+            let to = if *name == "sample_id" { DataType::UInt64 } else { DataType::Float64 };
+            let a = arrow::compute::cast(col, &to).map_err(|e| {
+                input(path, None, format!("column `{name}` has type {}, expected {to}: {e}", col.data_type()))
+            })?;
+            if let Some(i) = (0..a.len()).find(|&i| a.is_null(i)) {
+                return Err(input(path, Some(format!("row {}", row0 + i + 1)), format!("`{name}` is null")));
+            }
+            if *name == "sample_id" {
+                let a = a.as_any().downcast_ref::<UInt64Array>().expect("cast to UInt64");
+                t.ids.extend(a.values().iter().copied());
+            } else {
+                let a = a.as_any().downcast_ref::<Float64Array>().expect("cast to Float64");
+                t.columns.entry(name.to_string()).or_default().extend(a.values().iter().copied());
+            }
+        }
+        row0 += batch.num_rows();
+    }
+    Ok(t)
+}
+
+fn index(t: &Table, i: usize, name: &str, v: f64) -> Result<usize, EvalError> {
+    if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v < 1e9 {
+        Ok(v as usize)
+    } else {
+        Err(input(&t.path, t.at(i), format!("{name} must be a non-negative integer, got {v}")))
+    }
+}
+
+fn finite(t: &Table, i: usize, name: &str, v: f64) -> Result<f64, EvalError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(input(&t.path, t.at(i), format!("{name} is NaN or infinite")))
+    }
+}
+
+/// Ground truth: per sample id, the `J × 2` future.
+#[derive(Debug)]
+pub struct Truth {
+    pub description: String,
+    pub pred_len: usize,
+    pub futures: BTreeMap<u64, Vec<f64>>,
+}
+
+/// Read a truth table `sample_id, step, x, y`.
+pub fn truth_from_file(path: &Path) -> Result<Truth, EvalError> {
+    let t = read_table(path, &["sample_id", "step", "x", "y"], &[])?;
+    let (step, x, y) = (t.col("step")?, t.col("x")?, t.col("y")?);
+    let mut per: BTreeMap<u64, BTreeMap<usize, (f64, f64, usize)>> = BTreeMap::new();
+    for i in 0..t.len() {
+        let s = index(&t, i, "step", step[i])?;
+        let p = (finite(&t, i, "x", x[i])?, finite(&t, i, "y", y[i])?, i);
+        if let Some(prev) = per.entry(t.ids[i]).or_default().insert(s, p) {
+            return Err(input(path, t.at(i), format!("sample {} has step {s} twice (also {})", t.ids[i], t.at(prev.2).unwrap_or_default())));
+        }
+    }
+    let j = per.values().next().map(BTreeMap::len).unwrap_or(0);
+    let mut futures = BTreeMap::new();
+    for (id, steps) in per {
+        if steps.len() != j || steps.keys().next_back() != Some(&(j - 1)) {
+            return Err(input(path, None, format!("sample {id} has steps {:?}; every sample needs steps 0..{}", steps.keys().collect::<Vec<_>>(), j - 1)));
+        }
+        futures.insert(id, steps.values().flat_map(|p| [p.0, p.1]).collect());
+    }
+    Ok(Truth {
+        description: path.display().to_string(),
+        pred_len: j,
+        futures,
+    })
+}
+
+/// Ground truth from the dataset of an experiment config (its first cell), split
+/// `train`, `val` or `test`.
+pub fn truth_from_config(path: &Path, split: &str) -> Result<Truth, EvalError> {
+    let exp = cuqds::config::load(path)?;
+    let cell = &exp.cells[0].config;
+    let ds = cuqds_plugins::DATASETS
+        .build(&cell.dataset, &cell.build_ctx("dataset", &exp.base_dir))
+        .map_err(|p| cuqds::config::ConfigError {
+            file: path.to_path_buf(),
+            problems: p,
+        })?;
+    let s = ds.load()?;
+    let t = match split {
+        "train" => &s.train,
+        "val" | "validation" => &s.val,
+        "test" => &s.test,
+        other => return Err(input(path, None, format!("unknown split `{other}`; known: train, val, test"))),
+    };
+    let mut futures = BTreeMap::new();
+    for i in 0..t.len() {
+        if futures.insert(t.ids[i], t.future_of(i).to_vec()).is_some() {
+            return Err(input(path, None, format!("the dataset has sample id {} twice", t.ids[i])));
+        }
+    }
+    Ok(Truth {
+        description: format!("{} ({split} split of dataset {}, frame as configured)", path.display(), cell.dataset.name),
+        pred_len: t.pred_len,
+        futures,
+    })
+}
+
+/// Per sample: modes in mode-index order, each `J × 2`, and probabilities.
+struct SamplePreds {
+    modes: Vec<Vec<f64>>,
+    probs: Vec<f64>,
+}
+
+/// Read a prediction table and check it against the truth's J.
+fn read_predictions(path: &Path, j: usize) -> Result<(BTreeMap<u64, SamplePreds>, bool), EvalError> {
+    let t = read_table(path, &["sample_id", "mode", "step", "x", "y", "probability"], &["probability"])?;
+    let (mode, step, x, y) = (t.col("mode")?, t.col("step")?, t.col("x")?, t.col("y")?);
+    let prob = t.columns.get("probability");
+    // (sample, mode) → (probability, first row, step → point).
+    type ModeRows = (f64, usize, BTreeMap<usize, [f64; 2]>);
+    let mut per: BTreeMap<u64, BTreeMap<usize, ModeRows>> = BTreeMap::new();
+    for i in 0..t.len() {
+        let m = index(&t, i, "mode", mode[i])?;
+        let s = index(&t, i, "step", step[i])?;
+        if s >= j {
+            return Err(input(path, t.at(i), format!("step {s} is beyond the truth's {j} future steps")));
+        }
+        let p = match prob {
+            Some(p) => {
+                let v = p[i];
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(input(path, t.at(i), format!("probability must be finite and >= 0, got {v}")));
+                }
+                v
+            }
+            None => 1.0,
+        };
+        let pt = [finite(&t, i, "x", x[i])?, finite(&t, i, "y", y[i])?];
+        let e = per.entry(t.ids[i]).or_default().entry(m).or_insert((p, i, BTreeMap::new()));
+        if e.0 != p {
+            return Err(input(path, t.at(i), format!("sample {} mode {m}: probability {p} differs from {} on {}", t.ids[i], e.0, t.at(e.1).unwrap_or_default())));
+        }
+        if e.2.insert(s, pt).is_some() {
+            return Err(input(path, t.at(i), format!("sample {} mode {m} has step {s} twice", t.ids[i])));
+        }
+    }
+    let mut out = BTreeMap::new();
+    for (id, modes) in per {
+        let mut sp = SamplePreds {
+            modes: Vec::new(),
+            probs: Vec::new(),
+        };
+        for (m, (p, _, steps)) in modes {
+            if steps.len() != j {
+                return Err(input(path, None, format!("sample {id} mode {m} has {} of the {j} future steps", steps.len())));
+            }
+            sp.modes.push(steps.values().flatten().copied().collect());
+            sp.probs.push(p);
+        }
+        out.insert(id, sp);
+    }
+    Ok((out, prob.is_some()))
+}
+
+/// The scores of one prediction file.
+#[derive(Debug)]
+pub struct Report {
+    pub predictions: String,
+    pub truth: String,
+    pub samples: usize,
+    pub max_modes: usize,
+    pub probabilities: bool,
+    pub ks: Vec<usize>,
+    pub miss_threshold: f64,
+    pub metrics: Metrics,
+}
+
+/// Score `predictions` against `truth` at every k (SPEC §7).
+pub fn evaluate(predictions: &Path, truth: &Truth, ks: &[usize], miss_threshold: f64) -> Result<Report, EvalError> {
+    let j = truth.pred_len;
+    let (preds, has_prob) = read_predictions(predictions, j)?;
+    if let Some(id) = preds.keys().find(|id| !truth.futures.contains_key(id)) {
+        return Err(input(predictions, None, format!("sample {id} is not in the ground truth ({})", truth.description)));
+    }
+    let missing: Vec<&u64> = truth.futures.keys().filter(|id| !preds.contains_key(id)).collect();
+    if let Some(first) = missing.first() {
+        return Err(input(
+            predictions,
+            None,
+            format!("{} ground-truth sample(s) have no predictions (first: {first})", missing.len()),
+        ));
+    }
+    let mut acc = StepAccuracy {
+        ks: ks.to_vec(),
+        ade: vec![Vec::new(); ks.len()],
+        fde: vec![Vec::new(); ks.len()],
+        prob: vec![Vec::new(); ks.len()],
+    };
+    let mut max_modes = 0;
+    for (id, sp) in &preds {
+        // One sample at a time: samples may have different numbers of modes.
+        let p = Predictions {
+            modes_per_sample: sp.modes.len(),
+            pred_len: j,
+            modes: sp.modes.concat(),
+            probs: sp.probs.clone(),
+        };
+        max_modes = max_modes.max(sp.modes.len());
+        for (kk, &k) in ks.iter().enumerate() {
+            let (ade, fde, pr) = metrics::step_accuracy(&p, 0, &truth.futures[id], k);
+            acc.ade[kk].push(ade);
+            acc.fde[kk].push(fde);
+            acc.prob[kk].push(pr);
+        }
+    }
+    let mut m = metrics::accuracy_metrics(&acc, miss_threshold);
+    if !has_prob {
+        for (name, v) in &mut m.0 {
+            if name.starts_with("brier_") {
+                *v = None;
+            }
+        }
+    }
+    debug_assert_eq!(D, 2);
+    Ok(Report {
+        predictions: predictions.display().to_string(),
+        truth: truth.description.clone(),
+        samples: preds.len(),
+        max_modes,
+        probabilities: has_prob,
+        ks: ks.to_vec(),
+        miss_threshold,
+        metrics: m,
+    })
+}
+
+impl Report {
+    /// One row per k: minADE, minFDE, MR, brier-minFDE.
+    pub fn markdown(&self) -> String {
+        use cuqds::tables::fmt_metric;
+        let mut b = tabled::builder::Builder::default();
+        b.push_record(["k", "minADE", "minFDE", "MR", "brier-minFDE"]);
+        for k in &self.ks {
+            let g = |n: &str| fmt_metric(self.metrics.get(&format!("{n}_{k}")));
+            b.push_record([k.to_string(), g("min_ade"), g("min_fde"), g("mr"), g("brier_min_fde")]);
+        }
+        b.build().with(tabled::settings::Style::markdown()).to_string()
+    }
+
+    pub fn json(&self) -> serde_json::Value {
+        let metrics: serde_json::Map<String, serde_json::Value> = self
+            .metrics
+            .0
+            .iter()
+            .map(|(n, v)| (n.clone(), cuqds::output::json_metric(*v)))
+            .collect();
+        serde_json::json!({
+            "predictions": self.predictions,
+            "truth": self.truth,
+            "samples": self.samples,
+            "max_modes": self.max_modes,
+            "probabilities": self.probabilities,
+            "ks": self.ks,
+            "miss_threshold": self.miss_threshold,
+            "metrics": metrics,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    /// Truth: sample 1 moves (0,1),(0,2); sample 2 stays at (5,5),(5,5).
+    const TRUTH: &str = "sample_id,step,x,y\n1,0,0,1\n1,1,0,2\n2,0,5,5\n2,1,5,5\n";
+
+    #[test]
+    fn scores_with_and_without_probabilities() {
+        let d = tempfile::tempdir().unwrap();
+        let truth = truth_from_file(&write(d.path(), "t.csv", TRUTH)).unwrap();
+        assert_eq!(truth.pred_len, 2);
+        // Sample 1: mode 0 (p .3) is exact; mode 1 (p .7) ends 3 m off. Sample 2: one
+        // mode, 1 m off at the end.
+        let preds = "sample_id,mode,step,x,y,probability\n\
+            1,0,0,0,1,0.3\n1,0,1,0,2,0.3\n1,1,0,0,1,0.7\n1,1,1,3,2,0.7\n\
+            2,0,0,5,5,1\n2,0,1,6,5,1\n";
+        let r = evaluate(&write(d.path(), "p.csv", preds), &truth, &[1, 6], 2.0).unwrap();
+        // k = 1: sample 1 uses mode 1 (FDE 3, ADE 1.5), sample 2 FDE 1 (ADE 0.5).
+        assert_eq!(r.metrics.get("min_fde_1"), Some(2.0));
+        assert_eq!(r.metrics.get("min_ade_1"), Some(1.0));
+        assert_eq!(r.metrics.get("mr_1"), Some(0.5));
+        // k = 6: sample 1 uses mode 0 (FDE 0, renormalised p .3 → (1-.3)^2 = .49).
+        assert_eq!(r.metrics.get("min_fde_6"), Some(0.5));
+        let brier = r.metrics.get("brier_min_fde_6").unwrap();
+        assert!((brier - (0.5 + (0.49 + 0.0) / 2.0)).abs() < 1e-12, "{brier}");
+        assert!(r.markdown().contains("| 6 "));
+        assert_eq!(r.json()["samples"], 2);
+        // Without probabilities the first mode is the top one; no brier.
+        let nop = "sample_id,mode,step,x,y\n1,0,0,0,1\n1,0,1,0,2\n1,1,0,0,1\n1,1,1,3,2\n2,0,0,5,5\n2,0,1,6,5\n";
+        let r = evaluate(&write(d.path(), "q.csv", nop), &truth, &[1], 2.0).unwrap();
+        assert_eq!(r.metrics.get("min_fde_1"), Some(0.5));
+        assert_eq!(r.metrics.get("brier_min_fde_1"), None);
+        assert!(r.markdown().contains("–"));
+    }
+
+    #[test]
+    fn parquet_predictions_match_csv() {
+        use cuqds::output::{write_parquet, Column};
+        let d = tempfile::tempdir().unwrap();
+        let truth = truth_from_file(&write(d.path(), "t.csv", TRUTH)).unwrap();
+        let p = d.path().join("p.parquet");
+        let f = |v: &[f64]| Column::F64(v.iter().map(|x| Some(*x)).collect());
+        write_parquet(
+            &p,
+            vec![
+                ("sample_id".into(), Column::U64(vec![1, 1, 2, 2])),
+                ("mode".into(), f(&[0.0, 0.0, 0.0, 0.0])),
+                ("step".into(), f(&[0.0, 1.0, 0.0, 1.0])),
+                ("x".into(), f(&[0.0, 0.0, 5.0, 6.0])),
+                ("y".into(), f(&[1.0, 2.0, 5.0, 5.0])),
+            ],
+            vec![],
+        )
+        .unwrap();
+        let r = evaluate(&p, &truth, &[1], 2.0).unwrap();
+        assert_eq!(r.metrics.get("min_fde_1"), Some(0.5));
+        assert_eq!(r.metrics.get("min_ade_1"), Some(0.25));
+    }
+
+    fn bad(preds: &str) -> String {
+        let d = tempfile::tempdir().unwrap();
+        let truth = truth_from_file(&write(d.path(), "t.csv", TRUTH)).unwrap();
+        let e = evaluate(&write(d.path(), "p.csv", preds), &truth, &[1], 2.0).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        e.to_string()
+    }
+
+    #[test]
+    fn bad_predictions_are_located() {
+        let h = "sample_id,mode,step,x,y\n";
+        let ok2 = "2,0,0,5,5\n2,0,1,6,5\n";
+        assert!(bad("sample_id,mode,x,y\n1,0,0,1\n").contains("p.csv:line 1: the header lacks column `step`"));
+        assert!(bad(&format!("{h}1,0,0,abc,1\n")).contains("line 2: x is not a number"));
+        assert!(bad(&format!("{h}1,0,0,NaN,1\n")).contains("line 2: x is NaN or infinite"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,0,0,1\n")).contains("line 3: sample 1 mode 0 has step 0 twice"));
+        assert!(bad(&format!("{h}1,0,5,0,1\n")).contains("step 5 is beyond"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n{ok2}")).contains("sample 1 mode 0 has 1 of the 2 future steps"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,1,0,2\n")).contains("1 ground-truth sample(s) have no predictions (first: 2)"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,1,0,2\n{ok2}9,0,0,0,0\n9,0,1,0,0\n")).contains("sample 9 is not in the ground truth"));
+        assert!(bad(&format!("{h}-1,0,0,0,1\n")).contains("sample_id is not a non-negative integer"));
+        assert!(bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,0.5\n1,0,1,0,2,0.6\n").contains("line 3: sample 1 mode 0: probability 0.6 differs"));
+        assert!(bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,-1\n").contains("probability must be finite and >= 0"));
+        assert!(bad(h).contains("no rows"));
+        assert!(bad(&format!("{h}1,0.5,0,0,1\n")).contains("mode must be a non-negative integer"));
+    }
+}
