@@ -205,3 +205,64 @@ fn shipped_configs_validate() {
         assert_eq!(e.cells.len(), cells, "{name}");
     }
 }
+
+/// `cuqds evaluate` end to end: predictions = ground truth shifted 1 m along x, so
+/// minADE = minFDE = 1 exactly and nothing is a miss.
+#[test]
+fn evaluate_cli_against_a_dataset_config() {
+    let Some(root) = data("eth_ucy/raw") else { return };
+    let s = build("eth_ucy", &format!("{{root: '{}', scene: eth}}", root.display()))
+        .load()
+        .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut csv = String::from("sample_id,mode,step,x,y,probability\n");
+    for i in 0..s.test.len() {
+        for (j, p) in s.test.future_of(i).chunks(2).enumerate() {
+            csv.push_str(&format!("{},0,{j},{},{},1\n", s.test.ids[i], p[0] + 1.0, p[1]));
+        }
+    }
+    let preds = dir.path().join("p.csv");
+    std::fs::write(&preds, csv).unwrap();
+    let out = dir.path().join("m.json");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/eth-ucy.yaml");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
+        .args(["evaluate", preds.to_str().unwrap(), "--config", config.to_str().unwrap()])
+        .args(["--k", "1,6", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    assert!(stdout.contains("| 1 | 1.0000 | 1.0000 | 0.0000 | 1.0000 "), "{stdout}");
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(j["samples"], s.test.len());
+    assert!((j["metrics"]["min_fde_6"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+}
+
+/// Bad prediction files exit with code 2 and a located message (no data needed).
+#[test]
+fn evaluate_cli_rejects_bad_input_with_exit_code_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let truth = dir.path().join("t.csv");
+    std::fs::write(&truth, "sample_id,step,x,y\n1,0,0,0\n").unwrap();
+    let preds = dir.path().join("p.csv");
+    std::fs::write(&preds, "sample_id,mode,step,x,y\n1,0,0,inf,0\n").unwrap();
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
+        .args(["evaluate", preds.to_str().unwrap(), "--truth", truth.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("p.csv:line 2: x is NaN or infinite"), "{err}");
+    // A good file with the default output path next to the predictions.
+    std::fs::write(&preds, "sample_id,mode,step,x,y\n1,0,0,3,4\n").unwrap();
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
+        .args(["evaluate", preds.to_str().unwrap(), "--truth", truth.to_str().unwrap(), "--k", "1"])
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p.metrics.json")).unwrap()).unwrap();
+    assert_eq!(j["metrics"]["min_fde_1"], 5.0);
+    assert_eq!(j["metrics"]["mr_1"], 1.0);
+    assert_eq!(j["metrics"]["brier_min_fde_1"], serde_json::Value::Null);
+}
