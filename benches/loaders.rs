@@ -12,7 +12,10 @@ use std::time::Instant;
 const FULL_TRAIN: f64 = 205_942.0;
 
 fn csv_files(dir: &Path, out: &mut Vec<PathBuf>) {
-    for e in std::fs::read_dir(dir).expect("readable data folder").flatten() {
+    for e in std::fs::read_dir(dir)
+        .expect("readable data folder")
+        .flatten()
+    {
         let p = e.path();
         if p.is_dir() {
             csv_files(&p, out);

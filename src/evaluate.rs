@@ -11,9 +11,9 @@
 //! Without probabilities every mode counts as equally likely, so the first k modes
 //! (in mode-index order) are the top k, and brier-minFDE is not reported (it would
 //! only measure 1/k).
-use cuqds::metrics::{self, Metrics, StepAccuracy};
 use arrow::array::{Array, Float64Array, UInt64Array};
 use arrow::datatypes::DataType;
+use cuqds::metrics::{self, Metrics, StepAccuracy};
 use cuqds_contract::{Predictions, D};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -101,8 +101,12 @@ fn read_table(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, 
 }
 
 fn read_csv(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, EvalError> {
-    let text = std::fs::read_to_string(path).map_err(|e| input(path, None, format!("cannot read: {e}")))?;
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| input(path, None, format!("cannot read: {e}")))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
     let (_, header) = lines
         .next()
         .ok_or_else(|| input(path, Some("line 1".into()), "empty file: no header"))?;
@@ -125,24 +129,40 @@ fn read_csv(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, Ev
     let mut t = Table {
         path: path.to_path_buf(),
         ids: Vec::new(),
-        columns: at.iter().filter(|(n, _)| n != "sample_id").map(|(n, _)| (n.clone(), Vec::new())).collect(),
+        columns: at
+            .iter()
+            .filter(|(n, _)| n != "sample_id")
+            .map(|(n, _)| (n.clone(), Vec::new()))
+            .collect(),
         csv_lines: Some(Vec::new()),
     };
     for (i, line) in lines {
         let ln = i + 1;
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
         if f.len() != cols.len() {
-            return Err(input(path, Some(format!("line {ln}")), format!("expected {} fields, found {}", cols.len(), f.len())));
+            return Err(input(
+                path,
+                Some(format!("line {ln}")),
+                format!("expected {} fields, found {}", cols.len(), f.len()),
+            ));
         }
         for (name, k) in &at {
             if Some(*k) == id_col {
                 let id = f[*k].parse::<u64>().map_err(|_| {
-                    input(path, Some(format!("line {ln}")), format!("sample_id is not a non-negative integer: `{}`", f[*k]))
+                    input(
+                        path,
+                        Some(format!("line {ln}")),
+                        format!("sample_id is not a non-negative integer: `{}`", f[*k]),
+                    )
                 })?;
                 t.ids.push(id);
             } else {
                 let v = f[*k].parse::<f64>().map_err(|_| {
-                    input(path, Some(format!("line {ln}")), format!("{name} is not a number: `{}`", f[*k]))
+                    input(
+                        path,
+                        Some(format!("line {ln}")),
+                        format!("{name} is not a number: `{}`", f[*k]),
+                    )
                 })?;
                 t.columns.get_mut(name).expect("column").push(v);
             }
@@ -154,7 +174,8 @@ fn read_csv(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, Ev
 
 fn read_parquet(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table, EvalError> {
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let f = std::fs::File::open(path).map_err(|e| input(path, None, format!("cannot open: {e}")))?;
+    let f =
+        std::fs::File::open(path).map_err(|e| input(path, None, format!("cannot open: {e}")))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
         .and_then(|b| b.build())
         .map_err(|e| input(path, None, format!("not a readable parquet file: {e}")))?;
@@ -166,7 +187,13 @@ fn read_parquet(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table
     };
     let mut row0 = 0;
     for batch in reader {
-        let batch = batch.map_err(|e| input(path, Some(format!("row {}", row0 + 1)), format!("corrupt parquet data: {e}")))?;
+        let batch = batch.map_err(|e| {
+            input(
+                path,
+                Some(format!("row {}", row0 + 1)),
+                format!("corrupt parquet data: {e}"),
+            )
+        })?;
         for name in wanted {
             let Some(col) = batch.column_by_name(name) else {
                 if optional.contains(name) {
@@ -174,19 +201,43 @@ fn read_parquet(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table
                 }
                 return Err(input(path, None, format!("missing column `{name}`")));
             };
-            let to = if *name == "sample_id" { DataType::UInt64 } else { DataType::Float64 };
+            let to = if *name == "sample_id" {
+                DataType::UInt64
+            } else {
+                DataType::Float64
+            };
             let a = arrow::compute::cast(col, &to).map_err(|e| {
-                input(path, None, format!("column `{name}` has type {}, expected {to}: {e}", col.data_type()))
+                input(
+                    path,
+                    None,
+                    format!(
+                        "column `{name}` has type {}, expected {to}: {e}",
+                        col.data_type()
+                    ),
+                )
             })?;
             if let Some(i) = (0..a.len()).find(|&i| a.is_null(i)) {
-                return Err(input(path, Some(format!("row {}", row0 + i + 1)), format!("`{name}` is null")));
+                return Err(input(
+                    path,
+                    Some(format!("row {}", row0 + i + 1)),
+                    format!("`{name}` is null"),
+                ));
             }
             if *name == "sample_id" {
-                let a = a.as_any().downcast_ref::<UInt64Array>().expect("cast to UInt64");
+                let a = a
+                    .as_any()
+                    .downcast_ref::<UInt64Array>()
+                    .expect("cast to UInt64");
                 t.ids.extend(a.values().iter().copied());
             } else {
-                let a = a.as_any().downcast_ref::<Float64Array>().expect("cast to Float64");
-                t.columns.entry(name.to_string()).or_default().extend(a.values().iter().copied());
+                let a = a
+                    .as_any()
+                    .downcast_ref::<Float64Array>()
+                    .expect("cast to Float64");
+                t.columns
+                    .entry(name.to_string())
+                    .or_default()
+                    .extend(a.values().iter().copied());
             }
         }
         row0 += batch.num_rows();
@@ -198,7 +249,11 @@ fn index(t: &Table, i: usize, name: &str, v: f64) -> Result<usize, EvalError> {
     if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v < 1e9 {
         Ok(v as usize)
     } else {
-        Err(input(&t.path, t.at(i), format!("{name} must be a non-negative integer, got {v}")))
+        Err(input(
+            &t.path,
+            t.at(i),
+            format!("{name} must be a non-negative integer, got {v}"),
+        ))
     }
 }
 
@@ -206,7 +261,11 @@ fn finite(t: &Table, i: usize, name: &str, v: f64) -> Result<f64, EvalError> {
     if v.is_finite() {
         Ok(v)
     } else {
-        Err(input(&t.path, t.at(i), format!("{name} is NaN or infinite")))
+        Err(input(
+            &t.path,
+            t.at(i),
+            format!("{name} is NaN or infinite"),
+        ))
     }
 }
 
@@ -227,14 +286,30 @@ pub fn truth_from_file(path: &Path) -> Result<Truth, EvalError> {
         let s = index(&t, i, "step", step[i])?;
         let p = (finite(&t, i, "x", x[i])?, finite(&t, i, "y", y[i])?, i);
         if let Some(prev) = per.entry(t.ids[i]).or_default().insert(s, p) {
-            return Err(input(path, t.at(i), format!("sample {} has step {s} twice (also {})", t.ids[i], t.at(prev.2).unwrap_or_default())));
+            return Err(input(
+                path,
+                t.at(i),
+                format!(
+                    "sample {} has step {s} twice (also {})",
+                    t.ids[i],
+                    t.at(prev.2).unwrap_or_default()
+                ),
+            ));
         }
     }
     let j = per.values().next().map(BTreeMap::len).unwrap_or(0);
     let mut futures = BTreeMap::new();
     for (id, steps) in per {
         if steps.len() != j || steps.keys().next_back() != Some(&(j - 1)) {
-            return Err(input(path, None, format!("sample {id} has steps {:?}; every sample needs steps 0..{}", steps.keys().collect::<Vec<_>>(), j - 1)));
+            return Err(input(
+                path,
+                None,
+                format!(
+                    "sample {id} has steps {:?}; every sample needs steps 0..{}",
+                    steps.keys().collect::<Vec<_>>(),
+                    j - 1
+                ),
+            ));
         }
         futures.insert(id, steps.values().flat_map(|p| [p.0, p.1]).collect());
     }
@@ -261,16 +336,30 @@ pub fn truth_from_config(path: &Path, split: &str) -> Result<Truth, EvalError> {
         "train" => &s.train,
         "val" | "validation" => &s.val,
         "test" => &s.test,
-        other => return Err(input(path, None, format!("unknown split `{other}`; known: train, val, test"))),
+        other => {
+            return Err(input(
+                path,
+                None,
+                format!("unknown split `{other}`; known: train, val, test"),
+            ))
+        }
     };
     let mut futures = BTreeMap::new();
     for i in 0..t.len() {
         if futures.insert(t.ids[i], t.future_of(i).to_vec()).is_some() {
-            return Err(input(path, None, format!("the dataset has sample id {} twice", t.ids[i])));
+            return Err(input(
+                path,
+                None,
+                format!("the dataset has sample id {} twice", t.ids[i]),
+            ));
         }
     }
     Ok(Truth {
-        description: format!("{} ({split} split of dataset {}, frame as configured)", path.display(), cell.dataset.name),
+        description: format!(
+            "{} ({split} split of dataset {}, frame as configured)",
+            path.display(),
+            cell.dataset.name
+        ),
         pred_len: t.pred_len,
         futures,
     })
@@ -283,8 +372,15 @@ struct SamplePreds {
 }
 
 /// Read a prediction table and check it against the truth's J.
-fn read_predictions(path: &Path, j: usize) -> Result<(BTreeMap<u64, SamplePreds>, bool), EvalError> {
-    let t = read_table(path, &["sample_id", "mode", "step", "x", "y", "probability"], &["probability"])?;
+fn read_predictions(
+    path: &Path,
+    j: usize,
+) -> Result<(BTreeMap<u64, SamplePreds>, bool), EvalError> {
+    let t = read_table(
+        path,
+        &["sample_id", "mode", "step", "x", "y", "probability"],
+        &["probability"],
+    )?;
     let (mode, step, x, y) = (t.col("mode")?, t.col("step")?, t.col("x")?, t.col("y")?);
     let prob = t.columns.get("probability");
     // (sample, mode) → (probability, first row, step → point).
@@ -294,25 +390,50 @@ fn read_predictions(path: &Path, j: usize) -> Result<(BTreeMap<u64, SamplePreds>
         let m = index(&t, i, "mode", mode[i])?;
         let s = index(&t, i, "step", step[i])?;
         if s >= j {
-            return Err(input(path, t.at(i), format!("step {s} is beyond the truth's {j} future steps")));
+            return Err(input(
+                path,
+                t.at(i),
+                format!("step {s} is beyond the truth's {j} future steps"),
+            ));
         }
         let p = match prob {
             Some(p) => {
                 let v = p[i];
                 if !(v.is_finite() && v >= 0.0) {
-                    return Err(input(path, t.at(i), format!("probability must be finite and >= 0, got {v}")));
+                    return Err(input(
+                        path,
+                        t.at(i),
+                        format!("probability must be finite and >= 0, got {v}"),
+                    ));
                 }
                 v
             }
             None => 1.0,
         };
         let pt = [finite(&t, i, "x", x[i])?, finite(&t, i, "y", y[i])?];
-        let e = per.entry(t.ids[i]).or_default().entry(m).or_insert((p, i, BTreeMap::new()));
+        let e = per
+            .entry(t.ids[i])
+            .or_default()
+            .entry(m)
+            .or_insert((p, i, BTreeMap::new()));
         if e.0 != p {
-            return Err(input(path, t.at(i), format!("sample {} mode {m}: probability {p} differs from {} on {}", t.ids[i], e.0, t.at(e.1).unwrap_or_default())));
+            return Err(input(
+                path,
+                t.at(i),
+                format!(
+                    "sample {} mode {m}: probability {p} differs from {} on {}",
+                    t.ids[i],
+                    e.0,
+                    t.at(e.1).unwrap_or_default()
+                ),
+            ));
         }
         if e.2.insert(s, pt).is_some() {
-            return Err(input(path, t.at(i), format!("sample {} mode {m} has step {s} twice", t.ids[i])));
+            return Err(input(
+                path,
+                t.at(i),
+                format!("sample {} mode {m} has step {s} twice", t.ids[i]),
+            ));
         }
     }
     let mut out = BTreeMap::new();
@@ -323,7 +444,14 @@ fn read_predictions(path: &Path, j: usize) -> Result<(BTreeMap<u64, SamplePreds>
         };
         for (m, (p, _, steps)) in modes {
             if steps.len() != j {
-                return Err(input(path, None, format!("sample {id} mode {m} has {} of the {j} future steps", steps.len())));
+                return Err(input(
+                    path,
+                    None,
+                    format!(
+                        "sample {id} mode {m} has {} of the {j} future steps",
+                        steps.len()
+                    ),
+                ));
             }
             sp.modes.push(steps.values().flatten().copied().collect());
             sp.probs.push(p);
@@ -347,18 +475,37 @@ pub struct Report {
 }
 
 /// Score `predictions` against `truth` at every k (SPEC §7).
-pub fn evaluate(predictions: &Path, truth: &Truth, ks: &[usize], miss_threshold: f64) -> Result<Report, EvalError> {
+pub fn evaluate(
+    predictions: &Path,
+    truth: &Truth,
+    ks: &[usize],
+    miss_threshold: f64,
+) -> Result<Report, EvalError> {
     let j = truth.pred_len;
     let (preds, has_prob) = read_predictions(predictions, j)?;
     if let Some(id) = preds.keys().find(|id| !truth.futures.contains_key(id)) {
-        return Err(input(predictions, None, format!("sample {id} is not in the ground truth ({})", truth.description)));
+        return Err(input(
+            predictions,
+            None,
+            format!(
+                "sample {id} is not in the ground truth ({})",
+                truth.description
+            ),
+        ));
     }
-    let missing: Vec<&u64> = truth.futures.keys().filter(|id| !preds.contains_key(id)).collect();
+    let missing: Vec<&u64> = truth
+        .futures
+        .keys()
+        .filter(|id| !preds.contains_key(id))
+        .collect();
     if let Some(first) = missing.first() {
         return Err(input(
             predictions,
             None,
-            format!("{} ground-truth sample(s) have no predictions (first: {first})", missing.len()),
+            format!(
+                "{} ground-truth sample(s) have no predictions (first: {first})",
+                missing.len()
+            ),
         ));
     }
     let mut acc = StepAccuracy {
@@ -413,9 +560,17 @@ impl Report {
         b.push_record(["k", "minADE", "minFDE", "MR", "brier-minFDE"]);
         for k in &self.ks {
             let g = |n: &str| fmt_metric(self.metrics.get(&format!("{n}_{k}")));
-            b.push_record([k.to_string(), g("min_ade"), g("min_fde"), g("mr"), g("brier_min_fde")]);
+            b.push_record([
+                k.to_string(),
+                g("min_ade"),
+                g("min_fde"),
+                g("mr"),
+                g("brier_min_fde"),
+            ]);
         }
-        b.build().with(tabled::settings::Style::markdown()).to_string()
+        b.build()
+            .with(tabled::settings::Style::markdown())
+            .to_string()
     }
 
     pub fn json(&self) -> serde_json::Value {
@@ -469,7 +624,10 @@ mod tests {
         // k = 6: sample 1 uses mode 0 (FDE 0, renormalised p .3 → (1-.3)^2 = .49).
         assert_eq!(r.metrics.get("min_fde_6"), Some(0.5));
         let brier = r.metrics.get("brier_min_fde_6").unwrap();
-        assert!((brier - (0.5 + (0.49 + 0.0) / 2.0)).abs() < 1e-12, "{brier}");
+        assert!(
+            (brier - (0.5 + (0.49 + 0.0) / 2.0)).abs() < 1e-12,
+            "{brier}"
+        );
         assert!(r.markdown().contains("| 6 "));
         assert_eq!(r.json()["samples"], 2);
         // Without probabilities the first mode is the top one; no brier.
@@ -516,17 +674,30 @@ mod tests {
     fn bad_predictions_are_located() {
         let h = "sample_id,mode,step,x,y\n";
         let ok2 = "2,0,0,5,5\n2,0,1,6,5\n";
-        assert!(bad("sample_id,mode,x,y\n1,0,0,1\n").contains("p.csv:line 1: the header lacks column `step`"));
+        assert!(bad("sample_id,mode,x,y\n1,0,0,1\n")
+            .contains("p.csv:line 1: the header lacks column `step`"));
         assert!(bad(&format!("{h}1,0,0,abc,1\n")).contains("line 2: x is not a number"));
         assert!(bad(&format!("{h}1,0,0,NaN,1\n")).contains("line 2: x is NaN or infinite"));
-        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,0,0,1\n")).contains("line 3: sample 1 mode 0 has step 0 twice"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,0,0,1\n"))
+            .contains("line 3: sample 1 mode 0 has step 0 twice"));
         assert!(bad(&format!("{h}1,0,5,0,1\n")).contains("step 5 is beyond"));
-        assert!(bad(&format!("{h}1,0,0,0,1\n{ok2}")).contains("sample 1 mode 0 has 1 of the 2 future steps"));
-        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,1,0,2\n")).contains("1 ground-truth sample(s) have no predictions (first: 2)"));
-        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,1,0,2\n{ok2}9,0,0,0,0\n9,0,1,0,0\n")).contains("sample 9 is not in the ground truth"));
-        assert!(bad(&format!("{h}-1,0,0,0,1\n")).contains("sample_id is not a non-negative integer"));
-        assert!(bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,0.5\n1,0,1,0,2,0.6\n").contains("line 3: sample 1 mode 0: probability 0.6 differs"));
-        assert!(bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,-1\n").contains("probability must be finite and >= 0"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n{ok2}"))
+            .contains("sample 1 mode 0 has 1 of the 2 future steps"));
+        assert!(bad(&format!("{h}1,0,0,0,1\n1,0,1,0,2\n"))
+            .contains("1 ground-truth sample(s) have no predictions (first: 2)"));
+        assert!(bad(&format!(
+            "{h}1,0,0,0,1\n1,0,1,0,2\n{ok2}9,0,0,0,0\n9,0,1,0,0\n"
+        ))
+        .contains("sample 9 is not in the ground truth"));
+        assert!(
+            bad(&format!("{h}-1,0,0,0,1\n")).contains("sample_id is not a non-negative integer")
+        );
+        assert!(
+            bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,0.5\n1,0,1,0,2,0.6\n")
+                .contains("line 3: sample 1 mode 0: probability 0.6 differs")
+        );
+        assert!(bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,-1\n")
+            .contains("probability must be finite and >= 0"));
         assert!(bad(h).contains("no rows"));
         assert!(bad(&format!("{h}1,0.5,0,0,1\n")).contains("mode must be a non-negative integer"));
     }

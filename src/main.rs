@@ -149,7 +149,8 @@ fn run_evaluate(a: EvaluateArgs) -> Result<(), Failure> {
         (None, None) => unreachable!("clap requires one truth source"),
     }
     .map_err(fail)?;
-    let report = evaluate::evaluate(&a.predictions, &truth, &a.k, a.miss_threshold).map_err(fail)?;
+    let report =
+        evaluate::evaluate(&a.predictions, &truth, &a.k, a.miss_threshold).map_err(fail)?;
     let out = a
         .out
         .unwrap_or_else(|| a.predictions.with_extension("metrics.json"));

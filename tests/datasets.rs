@@ -20,9 +20,15 @@ fn data(sub: &str) -> Option<PathBuf> {
         return Some(p);
     }
     if std::env::var_os("CI").is_some() {
-        panic!("CI is set but the real data folder {} is missing", p.display());
+        panic!(
+            "CI is set but the real data folder {} is missing",
+            p.display()
+        );
     }
-    eprintln!("SKIPPED: {} is missing (set CUQDS_DATA or provide ../shared/data)", p.display());
+    eprintln!(
+        "SKIPPED: {} is missing (set CUQDS_DATA or provide ../shared/data)",
+        p.display()
+    );
     None
 }
 
@@ -37,7 +43,9 @@ fn build(name: &str, params: &str) -> Box<dyn Dataset> {
         name: name.into(),
         params: serde_yaml::from_str(params).unwrap(),
     };
-    DATASETS.build(&spec, &ctx).unwrap_or_else(|e| panic!("{e}"))
+    DATASETS
+        .build(&spec, &ctx)
+        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn check_split(t: &Trajectories) {
@@ -57,10 +65,15 @@ fn skipped(s: &Splits) -> HashMap<String, usize> {
 
 #[test]
 fn argoverse1_all_shipped_files() {
-    let Some(root) = data("argoverse1_sample") else { return };
+    let Some(root) = data("argoverse1_sample") else {
+        return;
+    };
     let ds = build(
         "argoverse1",
-        &format!("{{root: '{}', split: {{kind: time, train: 0.6, val: 0.2, test: 0.2}}}}", root.display()),
+        &format!(
+            "{{root: '{}', split: {{kind: time, train: 0.6, val: 0.2, test: 0.2}}}}",
+            root.display()
+        ),
     );
     let s = ds.load().unwrap();
     for t in [&s.train, &s.val, &s.test] {
@@ -70,8 +83,15 @@ fn argoverse1_all_shipped_files() {
     // 150 real sequences; the 2-timestamp API fixture is skipped and counted.
     assert_eq!(s.train.len() + s.val.len() + s.test.len(), 150);
     assert_eq!((s.train.len(), s.val.len(), s.test.len()), (90, 30, 30));
-    assert_eq!(skipped(&s)["sequences whose AGENT track is shorter than 50 steps"], 1);
-    assert!(s.info.protocol.contains("151 sequences: 81 MIA, 70 PIT"), "{}", s.info.protocol);
+    assert_eq!(
+        skipped(&s)["sequences whose AGENT track is shorter than 50 steps"],
+        1
+    );
+    assert!(
+        s.info.protocol.contains("151 sequences: 81 MIA, 70 PIT"),
+        "{}",
+        s.info.protocol
+    );
     // Time split: train ends before validation starts, which ends before test.
     assert!(s.train.timestamp.last() <= s.val.timestamp.first());
     assert!(s.val.timestamp.last() <= s.test.timestamp.first());
@@ -95,7 +115,9 @@ fn argoverse1_all_shipped_files() {
 
 #[test]
 fn argoverse1_city_shift() {
-    let Some(root) = data("argoverse1_sample/extra_sequences/data") else { return };
+    let Some(root) = data("argoverse1_sample/extra_sequences/data") else {
+        return;
+    };
     let ds = build(
         "argoverse1",
         &format!(
@@ -118,12 +140,17 @@ fn argoverse1_city_shift() {
 
 #[test]
 fn argoverse2_shipped_scenario() {
-    let Some(root) = data("av2_sample") else { return };
+    let Some(root) = data("av2_sample") else {
+        return;
+    };
     // The focal track has all 110 timesteps: sliding windows of 50 with stride 10 start
     // at 0, 10, …, 60 → 7 samples, split 5 / 1 / 1 in time order.
     let ds = build(
         "argoverse2",
-        &format!("{{root: '{}', obs_len: 20, pred_len: 30, stride: 10}}", root.display()),
+        &format!(
+            "{{root: '{}', obs_len: 20, pred_len: 30, stride: 10}}",
+            root.display()
+        ),
     );
     let s = ds.load().unwrap();
     for t in [&s.train, &s.val, &s.test] {
@@ -135,7 +162,10 @@ fn argoverse2_shipped_scenario() {
     // All tracks: more samples; tracks not covering a window are skipped and counted.
     let ds = build(
         "argoverse2",
-        &format!("{{root: '{}', obs_len: 20, pred_len: 30, stride: 10, agents: all}}", root.display()),
+        &format!(
+            "{{root: '{}', obs_len: 20, pred_len: 30, stride: 10, agents: all}}",
+            root.display()
+        ),
     );
     let s = ds.load().unwrap();
     let n = s.train.len() + s.val.len() + s.test.len();
@@ -156,7 +186,9 @@ fn argoverse2_shipped_scenario() {
 
 #[test]
 fn eth_ucy_five_leave_one_out_splits() {
-    let Some(root) = data("eth_ucy/raw") else { return };
+    let Some(root) = data("eth_ucy/raw") else {
+        return;
+    };
     let test_files: [(&str, &[&str]); 5] = [
         ("eth", &["biwi_eth"]),
         ("hotel", &["biwi_hotel"]),
@@ -165,7 +197,10 @@ fn eth_ucy_five_leave_one_out_splits() {
         ("zara2", &["crowds_zara02"]),
     ];
     for (scene, files) in test_files {
-        let ds = build("eth_ucy", &format!("{{root: '{}', scene: {scene}}}", root.display()));
+        let ds = build(
+            "eth_ucy",
+            &format!("{{root: '{}', scene: {scene}}}", root.display()),
+        );
         let s = ds.load().unwrap();
         for t in [&s.train, &s.val, &s.test] {
             check_split(t);
@@ -174,10 +209,17 @@ fn eth_ucy_five_leave_one_out_splits() {
         assert_eq!(s.test.scene_names, files.to_vec(), "{scene}");
         // Leave one out: the held-out files are not in training.
         for f in files {
-            assert!(!s.train.scene_names.iter().any(|n| n.starts_with(f)), "{scene}");
+            assert!(
+                !s.train.scene_names.iter().any(|n| n.starts_with(f)),
+                "{scene}"
+            );
         }
         assert!(s.train.len() > s.test.len() || scene == "univ", "{scene}");
-        assert!(s.info.protocol.contains("Social-GAN windowing"), "{}", s.info.protocol);
+        assert!(
+            s.info.protocol.contains("Social-GAN windowing"),
+            "{}",
+            s.info.protocol
+        );
         // Every sample of a kept window has at least one neighbour (windows have ≥ 2).
         let nb = s.test.neighbours.as_ref().unwrap();
         for i in 0..s.test.len() {
@@ -210,15 +252,25 @@ fn shipped_configs_validate() {
 /// minADE = minFDE = 1 exactly and nothing is a miss.
 #[test]
 fn evaluate_cli_against_a_dataset_config() {
-    let Some(root) = data("eth_ucy/raw") else { return };
-    let s = build("eth_ucy", &format!("{{root: '{}', scene: eth}}", root.display()))
-        .load()
-        .unwrap();
+    let Some(root) = data("eth_ucy/raw") else {
+        return;
+    };
+    let s = build(
+        "eth_ucy",
+        &format!("{{root: '{}', scene: eth}}", root.display()),
+    )
+    .load()
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut csv = String::from("sample_id,mode,step,x,y,probability\n");
     for i in 0..s.test.len() {
         for (j, p) in s.test.future_of(i).chunks(2).enumerate() {
-            csv.push_str(&format!("{},0,{j},{},{},1\n", s.test.ids[i], p[0] + 1.0, p[1]));
+            csv.push_str(&format!(
+                "{},0,{j},{},{},1\n",
+                s.test.ids[i],
+                p[0] + 1.0,
+                p[1]
+            ));
         }
     }
     let preds = dir.path().join("p.csv");
@@ -226,14 +278,27 @@ fn evaluate_cli_against_a_dataset_config() {
     let out = dir.path().join("m.json");
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/eth-ucy.yaml");
     let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
-        .args(["evaluate", preds.to_str().unwrap(), "--config", config.to_str().unwrap()])
+        .args([
+            "evaluate",
+            preds.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+        ])
         .args(["--k", "1,6", "--out", out.to_str().unwrap()])
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
-    assert!(stdout.contains("| 1 | 1.0000 | 1.0000 | 0.0000 | 1.0000 "), "{stdout}");
-    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert!(
+        run.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        stdout.contains("| 1 | 1.0000 | 1.0000 | 0.0000 | 1.0000 "),
+        "{stdout}"
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(j["samples"], s.test.len());
     assert!((j["metrics"]["min_fde_6"].as_f64().unwrap() - 1.0).abs() < 1e-9);
 }
@@ -247,7 +312,12 @@ fn evaluate_cli_rejects_bad_input_with_exit_code_2() {
     let preds = dir.path().join("p.csv");
     std::fs::write(&preds, "sample_id,mode,step,x,y\n1,0,0,inf,0\n").unwrap();
     let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
-        .args(["evaluate", preds.to_str().unwrap(), "--truth", truth.to_str().unwrap()])
+        .args([
+            "evaluate",
+            preds.to_str().unwrap(),
+            "--truth",
+            truth.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert_eq!(run.status.code(), Some(2));
@@ -256,12 +326,20 @@ fn evaluate_cli_rejects_bad_input_with_exit_code_2() {
     // A good file with the default output path next to the predictions.
     std::fs::write(&preds, "sample_id,mode,step,x,y\n1,0,0,3,4\n").unwrap();
     let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
-        .args(["evaluate", preds.to_str().unwrap(), "--truth", truth.to_str().unwrap(), "--k", "1"])
+        .args([
+            "evaluate",
+            preds.to_str().unwrap(),
+            "--truth",
+            truth.to_str().unwrap(),
+            "--k",
+            "1",
+        ])
         .output()
         .unwrap();
     assert!(run.status.success());
     let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p.metrics.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p.metrics.json")).unwrap())
+            .unwrap();
     assert_eq!(j["metrics"]["min_fde_1"], 5.0);
     assert_eq!(j["metrics"]["mr_1"], 1.0);
     assert_eq!(j["metrics"]["brier_min_fde_1"], serde_json::Value::Null);

@@ -702,6 +702,34 @@ mod tests {
     }
 
     #[test]
+    fn file_lists_resolve_against_the_config_directory() {
+        let d = dir_with(&[
+            ("1.csv", csv(3.0, 10, "MIA")),
+            ("2.csv", csv(1.0, 10, "PIT")),
+            ("3.csv", csv(2.0, 10, "MIA")),
+            ("4.csv", csv(2.0, 10, "MIA")),
+            ("train.txt", "1.csv\n\n4\n".into()),
+        ]);
+        let ctx = cuqds_contract::BuildCtx {
+            path: "dataset".into(),
+            alpha: 0.1,
+            seed: 0,
+            base_dir: d.path(),
+        };
+        let raw = serde_yaml::from_str(
+            "{root: ., obs_len: 4, pred_len: 6, split: {kind: files, train: train.txt, val: ['2'], test: ['3']}}",
+        )
+        .unwrap();
+        let s = (PLUGIN.build)(&raw, &ctx).unwrap().load().unwrap();
+        assert_eq!(s.train.ids, vec![4, 1]);
+        assert_eq!((s.val.ids.clone(), s.test.ids.clone()), (vec![2], vec![3]));
+        let raw = serde_yaml::from_str("{root: ., split: {kind: files, train: nope.txt, val: [], test: []}}").unwrap();
+        let e = (PLUGIN.build)(&raw, &ctx).err().unwrap();
+        assert_eq!(e.0[0].path, "dataset.split.train");
+        assert!(e.0[0].message.contains("cannot read the list"), "{}", e.0[0].message);
+    }
+
+    #[test]
     fn empty_directory_is_an_error() {
         let d = tempfile::tempdir().unwrap();
         let e = load(d.path(), city_split()).unwrap_err().to_string();

@@ -634,7 +634,7 @@ mod tests {
         .unwrap();
         assert_eq!((s.train.len(), s.val.len(), s.test.len()), (2, 1, 1));
         assert!(s.val.timestamp[0] < s.test.timestamp[0]);
-        assert_eq!(s.test.neighbours.as_ref().unwrap().mask[0], true);
+        assert!(s.test.neighbours.as_ref().unwrap().mask[0]);
     }
 
     #[test]

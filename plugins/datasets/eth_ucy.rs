@@ -130,8 +130,12 @@ fn integer_id(v: f64, file: &Path, line: usize, what: &str) -> PluginResult<i64>
     Ok(v as i64)
 }
 
-/// Parse one file; errors name the file, the line and the reason.
-pub(crate) fn parse_file(path: &Path) -> PluginResult<(Vec<i64>, Vec<(i64, i64, f64, f64)>)> {
+/// One observation: (frame, pedestrian, x, y).
+type Row = (i64, i64, f64, f64);
+
+/// Parse one file into its sorted unique frame ids and rows; errors name the file,
+/// the line and the reason.
+pub(crate) fn parse_file(path: &Path) -> PluginResult<(Vec<i64>, Vec<Row>)> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| PluginError::input(path.display(), None, format!("cannot read: {e}")))?;
     let mut rows = Vec::new();
@@ -174,7 +178,7 @@ pub(crate) fn parse_file(path: &Path) -> PluginResult<(Vec<i64>, Vec<(i64, i64, 
     Ok((frames, rows))
 }
 
-fn group(frames: Vec<i64>, rows: Vec<(i64, i64, f64, f64)>) -> Parsed {
+fn group(frames: Vec<i64>, rows: Vec<Row>) -> Parsed {
     let mut by_frame = vec![Vec::new(); frames.len()];
     let mut tracks: HashMap<i64, Vec<usize>> = HashMap::new();
     for (f, ped, x, y) in rows {
@@ -204,7 +208,7 @@ fn longest_run(t: &[usize]) -> usize {
 
 impl EthUcy {
     /// Windows of one file → samples (world frame) and skip counts.
-    fn windows(&self, path: &Path, offset: f64) -> PluginResult<(Vec<RawSample>, Skips, f64)> {
+    fn windows(&self, path: &Path) -> PluginResult<(Vec<RawSample>, Skips, f64)> {
         let p = &self.p;
         let (frames, rows) = parse_file(path)?;
         let d = group(frames, rows);
@@ -263,7 +267,7 @@ impl EthUcy {
                     v
                 })
                 .collect();
-            let t_obs = offset + d.frames[start + p.obs_len - 1] as f64 * secs_per_frame;
+            let t_obs = d.frames[start + p.obs_len - 1] as f64 * secs_per_frame;
             for (a, agent) in pts.iter().enumerate() {
                 let neighbours = pts
                     .iter()
@@ -297,7 +301,7 @@ impl EthUcy {
         // Parallel across files; each worker holds one file's text at a time.
         let parts: Vec<(Vec<RawSample>, Skips, f64)> = files
             .par_iter()
-            .map(|f| self.windows(f, 0.0))
+            .map(|f| self.windows(f))
             .collect::<PluginResult<_>>()?;
         let mut skips = Skips::default();
         let mut samples = Vec::new();

@@ -126,16 +126,15 @@ impl Default for Fractions {
 
 impl Fractions {
     pub fn check(&self, c: &mut cuqds_contract::Checker, key: &str) {
-        for (k, v) in [("train", self.train), ("val", self.val), ("test", self.test)] {
+        for (k, v) in [
+            ("train", self.train),
+            ("val", self.val),
+            ("test", self.test),
+        ] {
             c.non_negative(&format!("{key}.{k}"), v);
         }
         let sum = self.train + self.val + self.test;
-        c.require(
-            key,
-            (sum - 1.0).abs() < 1e-9,
-            "train + val + test = 1",
-            sum,
-        );
+        c.require(key, (sum - 1.0).abs() < 1e-9, "train + val + test = 1", sum);
     }
     /// Cut points of `n` items: `[0, a)` train, `[a, b)` val, `[b, n)` test (rounded).
     pub fn cuts(&self, n: usize) -> (usize, usize) {
@@ -179,10 +178,7 @@ pub fn assemble(
     t.future.reserve(samples.len() * fl);
     let mut dropped = 0;
     for mut s in samples {
-        let anchor = (
-            s.points[(obs_len - 1) * D],
-            s.points[(obs_len - 1) * D + 1],
-        );
+        let anchor = (s.points[(obs_len - 1) * D], s.points[(obs_len - 1) * D + 1]);
         let dist = |h: &Vec<f64>| {
             (h[(obs_len - 1) * D] - anchor.0).hypot(h[(obs_len - 1) * D + 1] - anchor.1)
         };
