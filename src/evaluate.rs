@@ -14,7 +14,7 @@
 use arrow::array::{Array, Float64Array, UInt64Array};
 use arrow::datatypes::DataType;
 use cuqds::metrics::{self, Metrics, StepAccuracy};
-use cuqds_contract::{Predictions, D};
+use cuqds_contract::Predictions;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -539,7 +539,6 @@ pub fn evaluate(
             }
         }
     }
-    debug_assert_eq!(D, 2);
     Ok(Report {
         predictions: predictions.display().to_string(),
         truth: truth.description.clone(),

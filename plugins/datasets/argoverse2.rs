@@ -171,7 +171,7 @@ fn no_nulls(file: &Path, a: &dyn Array, name: &str, row0: usize) -> PluginResult
     Ok(())
 }
 
-/// Read one scenario file (public for tests and benchmarks).
+/// Read one scenario file: every row, with located errors for bad values.
 fn read_rows(file: &Path) -> PluginResult<Rows> {
     let f = std::fs::File::open(file).map_err(|e| bad(file, None, format!("cannot open: {e}")))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
