@@ -3,7 +3,13 @@ use cuqds_contract::Dataset;
 
 cuqds_contract::registry!(pub static DATASETS: "dataset", dyn Dataset = [
     synthetic,
+    argoverse1,
+    argoverse2,
+    eth_ucy,
 ]);
+
+/// Parsing, splitting and assembling helpers shared by the file-based loaders.
+pub mod loader;
 
 /// Coordinate frame of samples (SPEC §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
