@@ -5,7 +5,17 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     none,
     split_cp,
     p_control,
+    quantile_tracker,
+    aci,
+    pid,
+    dtaci,
+    sf_ogd,
+    saocp,
+    window_cp,
 ]);
+
+/// Shared order-statistics structures (not a plugin).
+pub mod order_stats;
 
 #[cfg(test)]
 mod suite;

@@ -2,17 +2,45 @@
 use super::CALIBRATORS;
 use cuqds_contract::{BuildCtx, PluginSpec};
 
-fn build_all(alpha: f64) -> Vec<(&'static str, Box<dyn cuqds_contract::Calibrator>)> {
+/// Non-default parameter sets that take other code paths; every registered
+/// calibrator is also built with its defaults.
+pub const VARIANTS: &[(&str, &str)] = &[
+    ("quantile_tracker", "{step: fixed, lr: 0.1}"),
+    ("quantile_tracker", "{step: decaying, lr: 1.0}"),
+    ("aci", "{clipped: true}"),
+    ("aci", "{window: 50}"),
+    ("pid", "{scorecaster: ewma}"),
+    ("pid", "{ki: 0.0, step: fixed, lr: 0.1}"),
+    ("dtaci", "{window: 200}"),
+    ("window_cp", "{window: 20}"),
+];
+
+fn build_all(alpha: f64) -> Vec<(String, Box<dyn cuqds_contract::Calibrator>)> {
     let ctx = BuildCtx {
         path: "calibrator".into(),
         alpha,
         seed: 1,
         base_dir: std::path::Path::new("."),
     };
-    CALIBRATORS
+    let mut out: Vec<(String, Box<dyn cuqds_contract::Calibrator>)> = CALIBRATORS
         .names()
-        .map(|n| (n, CALIBRATORS.build(&PluginSpec::named(n), &ctx).expect(n)))
-        .collect()
+        .map(|n| {
+            (
+                n.to_string(),
+                CALIBRATORS.build(&PluginSpec::named(n), &ctx).expect(n),
+            )
+        })
+        .collect();
+    for (n, params) in VARIANTS {
+        let spec = PluginSpec {
+            name: n.to_string(),
+            params: serde_yaml::from_str(params).unwrap(),
+        };
+        let label = format!("{n} {params}");
+        let c = CALIBRATORS.build(&spec, &ctx).expect(&label);
+        out.push((label, c));
+    }
+    out
 }
 
 fn stream(n: usize, seed: u64) -> Vec<f64> {
@@ -46,7 +74,7 @@ fn every_calibrator_builds_with_defaults_and_names_are_unique() {
     dedup.sort();
     dedup.dedup();
     assert_eq!(names.len(), dedup.len());
-    assert_eq!(build_all(0.1).len(), names.len());
+    assert_eq!(build_all(0.1).len(), names.len() + VARIANTS.len());
 }
 
 #[test]
@@ -94,5 +122,59 @@ fn run_matches_step_by_step() {
             })
             .collect();
         assert_eq!(qa, qb, "{name}: run() differs from threshold()/update()");
+    }
+}
+
+/// Scores with infinities, NaN, zeros, negatives and huge values: no calibrator may
+/// turn them into a NaN threshold.
+#[test]
+fn hostile_scores_never_make_nan() {
+    let mut hostile = stream(300, 7);
+    for (i, v) in [
+        f64::INFINITY,
+        f64::NAN,
+        0.0,
+        -1.0,
+        1e300,
+        f64::INFINITY,
+        f64::INFINITY,
+        5e-324,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        hostile[i * 30] = v;
+    }
+    let all_inf = vec![f64::INFINITY; 200];
+    for alpha in [0.01, 0.1, 0.5] {
+        for (name, mut c) in build_all(alpha) {
+            let q = run(c.as_mut(), &hostile, &hostile);
+            assert!(q.iter().all(|q| !q.is_nan()), "{name} alpha {alpha}");
+            let q = run(c.as_mut(), &all_inf, &all_inf);
+            assert!(q.iter().all(|q| !q.is_nan()), "{name} on infinite scores");
+        }
+    }
+}
+
+/// The test stage starts from the validated state: the first test threshold is the
+/// threshold after the validation pass, and (for every rule that learns) a different
+/// validation stream gives different test thresholds.
+#[test]
+fn test_stage_starts_from_the_validated_state() {
+    let test = stream(300, 9);
+    let small = stream(400, 10);
+    let big: Vec<f64> = small.iter().map(|s| 10.0 * s + 5.0).collect();
+    for ((name, mut a), (_, mut b)) in build_all(0.1).into_iter().zip(build_all(0.1)) {
+        let mut q = Vec::new();
+        a.run(&small, &mut q);
+        a.start_test();
+        let after_val = a.threshold();
+        q.clear();
+        a.run(&test, &mut q);
+        assert_eq!(q[0].to_bits(), after_val.to_bits(), "{name}");
+        let qb = run(b.as_mut(), &big, &test);
+        if name != "none" {
+            assert_ne!(q, qb, "{name}: the validation stream left no trace");
+        }
     }
 }
