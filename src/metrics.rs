@@ -7,7 +7,17 @@
 //!   Gaussian with infinite scale has zero density); means over steps are then +inf and
 //!   are reported as such — never NaN. `infinite_share` says how often it happened;
 //! * quantiles of widths use linear interpolation between order statistics (an
-//!   infinite neighbour with non-zero weight gives +inf).
+//!   infinite neighbour with non-zero weight gives +inf);
+//! * local coverage error LCE_w: the largest |coverage of w consecutive steps −
+//!   (1 − alpha)| over every window of w steps of the test stream (all n − w + 1
+//!   positions); `None` when the stream is shorter than w;
+//! * recovery time after a known change point c ([`recovery_time`]): with
+//!   m_t the miss rate of the trailing window of [`RECOVERY_WINDOW`] steps ending at t,
+//!   the number of steps after the first window that lies entirely after the change
+//!   (t0 = c + W − 1) until m_t ≤ alpha + [`RECOVERY_TOLERANCE`]: 0 when the first
+//!   post-change window is already within tolerance, +inf when the stream ends first;
+//!   a change point with fewer than W steps after it is not counted.
+//!   `recovery_steps` is the mean over the counted change points (`None` if none).
 use cuqds_contract::{is_miss, Predictions, Sigmas, Trajectories, D};
 
 /// Ordered metric names and values; `None` = not applicable (e.g. no estimator).
@@ -183,6 +193,65 @@ pub struct CalibrationInput<'a> {
     /// `[N, J]` squared top-mode residuals.
     pub sq_res: &'a [f64],
     pub pred_len: usize,
+    /// Known change points of the test stream (step indices), for recovery times.
+    pub change_points: &'a [usize],
+}
+
+/// Trailing window of the recovery time (steps).
+pub const RECOVERY_WINDOW: usize = 100;
+/// Recovered means a trailing miss rate of at most alpha + this.
+pub const RECOVERY_TOLERANCE: f64 = 0.05;
+
+/// Largest |coverage over `w` consecutive steps − (1 − alpha)|, None if fewer than w
+/// steps. O(n) with a running count.
+pub fn local_coverage_error(misses: &[bool], alpha: f64, w: usize) -> Option<f64> {
+    if w == 0 || misses.len() < w {
+        return None;
+    }
+    let mut count = misses[..w].iter().filter(|&&m| m).count();
+    let dev = |c: usize| ((w - c) as f64 / w as f64 - (1.0 - alpha)).abs();
+    let mut worst = dev(count);
+    for i in w..misses.len() {
+        count += misses[i] as usize;
+        count -= misses[i - w] as usize;
+        worst = worst.max(dev(count));
+    }
+    Some(worst)
+}
+
+/// Length of the longest run of consecutive misses.
+pub fn longest_miss_run(misses: &[bool]) -> usize {
+    let (mut best, mut cur) = (0, 0);
+    for &m in misses {
+        cur = if m { cur + 1 } else { 0 };
+        best = best.max(cur);
+    }
+    best
+}
+
+/// Recovery time after change point `cp` (see the module docs); None when fewer than
+/// `window` steps follow the change, +inf when the miss rate never gets back within
+/// `alpha + tol`.
+pub fn recovery_time(misses: &[bool], cp: usize, alpha: f64, window: usize, tol: f64) -> Option<f64> {
+    let w = window.max(1);
+    if cp + w > misses.len() {
+        return None;
+    }
+    // Integer comparison: misses ≤ (alpha + tol)·w, with a tolerance for the product.
+    let limit = (alpha + tol) * w as f64 + 1e-9;
+    let mut count = misses[cp..cp + w].iter().filter(|&&m| m).count();
+    let mut t = cp + w - 1;
+    loop {
+        if count as f64 <= limit {
+            return Some((t - (cp + w - 1)) as f64);
+        }
+        t += 1;
+        if t >= misses.len() {
+            return Some(f64::INFINITY);
+        }
+        count += misses[t] as usize;
+        count -= misses[t - w] as usize;
+    }
 }
 
 pub fn half_width(q: f64, sigma_scalar: f64) -> f64 {
@@ -201,6 +270,7 @@ pub fn calibration_metrics(c: &CalibrationInput) -> Metrics {
         .zip(c.thresholds)
         .map(|(&s, &q)| !is_miss(s, q))
         .collect();
+    let misses: Vec<bool> = covered.iter().map(|&c| !c).collect();
     let cr = mean(covered.iter().map(|&b| b as u8 as f64));
     let mut m = Metrics::default();
     m.push("cr", cr);
@@ -213,6 +283,18 @@ pub fn calibration_metrics(c: &CalibrationInput) -> Metrics {
             mean(covered[a..b].iter().map(|&x| x as u8 as f64)),
         );
     }
+    m.push("lce_20", local_coverage_error(&misses, c.alpha, 20));
+    m.push("lce_100", local_coverage_error(&misses, c.alpha, 100));
+    m.push(
+        "longest_miss_run",
+        (n > 0).then(|| longest_miss_run(&misses) as f64),
+    );
+    m.push(
+        "recovery_steps",
+        mean(c.change_points.iter().filter_map(|&cp| {
+            recovery_time(&misses, cp, c.alpha, RECOVERY_WINDOW, RECOVERY_TOLERANCE)
+        })),
+    );
     let j = c.pred_len;
     let nll = |unit: bool| {
         mean((0..n).map(|i| {
@@ -328,12 +410,63 @@ mod tests {
             sigma: &sigma,
             sq_res: &[0.0; 4],
             pred_len: 1,
+            change_points: &[],
         });
+        assert_eq!(m.get("longest_miss_run"), Some(1.0));
+        assert_eq!(m.get("lce_20"), None, "shorter than the window");
+        assert!(m.0.iter().any(|(n, v)| n == "recovery_steps" && v.is_none()));
         assert_eq!(m.get("cr"), Some(0.5));
         assert_eq!(m.get("coverage_gap"), Some(0.0));
         assert_eq!(m.get("infinite_share"), Some(0.25));
         assert_eq!(m.get("half_width_mean"), Some(f64::INFINITY));
         assert_eq!(m.get("half_width_median"), Some(2.0));
         assert!(m.0.iter().all(|(_, v)| v.is_none_or(|v| !v.is_nan())));
+    }
+
+    #[test]
+    fn local_coverage_and_miss_runs() {
+        // 20 covered, then 5 misses, then 75 covered; alpha = 0.1.
+        let mut m = vec![false; 100];
+        for x in &mut m[20..25] {
+            *x = true;
+        }
+        // Worst 20-window holds all 5 misses: coverage 0.75, deviation 0.15.
+        assert!((local_coverage_error(&m, 0.1, 20).unwrap() - 0.15).abs() < 1e-12);
+        // The only 100-window: coverage 0.95, deviation 0.05.
+        assert!((local_coverage_error(&m, 0.1, 100).unwrap() - 0.05).abs() < 1e-12);
+        assert_eq!(local_coverage_error(&m, 0.1, 101), None);
+        assert_eq!(longest_miss_run(&m), 5);
+        assert_eq!(longest_miss_run(&[]), 0);
+    }
+
+    #[test]
+    fn recovery_time_definition() {
+        let w = RECOVERY_WINDOW;
+        // Change at 100, then 40 consecutive misses, then all covered.
+        let mut m = vec![false; 1000];
+        for x in &mut m[100..140] {
+            *x = true;
+        }
+        // The window ending at t holds the misses in (t - w, t]; it is within 0.15 (15
+        // misses) once t - w + 1 >= 125, i.e. t = 224; the first post-change window ends
+        // at 199, so recovery = 25.
+        assert_eq!(recovery_time(&m, 100, 0.1, w, 0.05), Some(25.0));
+        // Unaffected: 0. Never recovering: +inf. Too close to the end: None.
+        assert_eq!(recovery_time(&vec![false; 500], 100, 0.1, w, 0.05), Some(0.0));
+        assert_eq!(recovery_time(&vec![true; 500], 100, 0.1, w, 0.05), Some(f64::INFINITY));
+        assert_eq!(recovery_time(&m, 950, 0.1, w, 0.05), None);
+        let sigma = Sigmas::constant(1000, 1.0);
+        let scores: Vec<f64> = m.iter().map(|&x| if x { 2.0 } else { 0.0 }).collect();
+        let metrics = calibration_metrics(&CalibrationInput {
+            alpha: 0.1,
+            scores: &scores,
+            thresholds: &vec![1.0; 1000],
+            sigma: &sigma,
+            sq_res: &vec![0.0; 1000],
+            pred_len: 1,
+            change_points: &[100, 990],
+        });
+        assert_eq!(metrics.get("recovery_steps"), Some(25.0));
+        assert_eq!(metrics.get("longest_miss_run"), Some(40.0));
     }
 }

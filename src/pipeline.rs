@@ -344,6 +344,7 @@ pub fn run(
                     sigma: stest,
                     sq_res: &group.sq_res,
                     pred_len: group.test.data.pred_len,
+                    change_points: &group.info.change_points,
                 }));
                 thresholds = Some(q);
                 test_scores = Some(ts.as_slice());

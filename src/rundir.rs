@@ -175,7 +175,61 @@ pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
             "infinite_share",
         ],
     ));
+    out.push_str(&league_table(exp, results));
     out.push('\n');
+    out
+}
+
+/// The calibrator league table (SPEC §8): one row per cell (its axis values, so one
+/// row per calibrator in a calibrator matrix) with the coverage, local-coverage,
+/// recovery, width and speed columns. ns/step is wall time and varies run to run;
+/// it is shown here but kept out of `summary.json`. Empty when no cell was calibrated.
+pub fn league_table(exp: &Experiment, results: &[CellResult]) -> String {
+    if !results.iter().any(|r| r.metrics.get("cr").is_some()) {
+        return String::new();
+    }
+    let with_time: Vec<Metrics> = results
+        .iter()
+        .map(|r| {
+            let mut m = r.metrics.clone();
+            m.push("ns_per_step", r.ns_per_step);
+            m
+        })
+        .collect();
+    let rows: Vec<(Vec<String>, &Metrics)> = results
+        .iter()
+        .zip(&with_time)
+        .map(|(r, m)| {
+            let labels = if r.cell.axes.is_empty() {
+                vec![r.cell.id.clone()]
+            } else {
+                r.cell.axes.iter().map(|(_, v)| v.clone()).collect()
+            };
+            (labels, m)
+        })
+        .collect();
+    let mut out = String::from("\n\n## Calibrator league table (test stream)\n\n");
+    out.push_str(&format!(
+        "LCE_w: worst |coverage of w consecutive steps − (1 − alpha)|; recovery: mean steps, \
+         after the first {w}-step window past each known change point, until the trailing \
+         {w}-step miss rate is ≤ alpha + {tol} (– without change points).\n\n",
+        w = crate::metrics::RECOVERY_WINDOW,
+        tol = crate::metrics::RECOVERY_TOLERANCE
+    ));
+    out.push_str(&tables::markdown(
+        &exp.axes,
+        &rows,
+        &[
+            "cr",
+            "coverage_gap",
+            "lce_20",
+            "lce_100",
+            "longest_miss_run",
+            "recovery_steps",
+            "half_width_mean",
+            "ns_per_step",
+        ],
+    ));
     out
 }
 
