@@ -4,6 +4,7 @@
 //! [`config`] reads and checks experiment files (SPEC §9), [`pipeline`] runs the
 //! training, validation and online test stages (SPEC §3), [`metrics`] computes SPEC §7,
 //! and [`rundir`] / [`output`] / [`tables`] write SPEC §8's outputs.
+pub mod calibrate;
 pub mod config;
 pub mod metrics;
 pub mod output;

@@ -40,6 +40,37 @@ enum Command {
     Plugins,
     /// Show the libtorch setup (version check, CUDA).
     Info,
+    /// Run calibrators on an external score stream (Parquet or CSV with a `score`
+    /// column; optional `sigma` and `split` = val/test columns). See docs/calibrate.md.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(clap::Args)]
+struct CalibrateArgs {
+    /// Score file: .parquet or .csv, one row per step in stream order.
+    input: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Target miscoverage.
+    #[arg(long, default_value_t = 0.1)]
+    alpha: f64,
+    /// Calibrator: a name or a YAML mapping `{name: aci, params: {clipped: true}}`;
+    /// repeat for several. Default: every registered calibrator with its defaults.
+    #[arg(long = "calibrator", short = 'c')]
+    calibrators: Vec<String>,
+    /// Without a `split` column: the first N rows are the validation stream.
+    #[arg(long, conflicts_with = "val_fraction")]
+    val: Option<usize>,
+    /// Without a `split` column: the first ⌊F·rows⌋ rows are the validation stream.
+    #[arg(long)]
+    val_fraction: Option<f64>,
+    /// A known change point (test-step index) for recovery times; repeatable.
+    #[arg(long = "change-point")]
+    change_points: Vec<usize>,
+    /// Seed passed to the calibrators.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 /// A failure and the exit code it maps to.
@@ -77,6 +108,7 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             print!("{}", plugin_listing());
             Ok(())
         }
+        Command::Calibrate(a) => calibrate(a),
         Command::Info => {
             println!("cuqds {}", env!("CARGO_PKG_VERSION"));
             println!(
@@ -104,6 +136,27 @@ fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Resu
     let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
     println!("{md}");
     progress.note(format!("results in {}", dir.display()));
+    Ok(())
+}
+
+fn calibrate(a: CalibrateArgs) -> Result<(), Failure> {
+    use cuqds::calibrate::{Options, ValSplit};
+    let val = match (a.val, a.val_fraction) {
+        (Some(n), _) => Some(ValSplit::Rows(n)),
+        (None, Some(f)) => Some(ValSplit::Fraction(f)),
+        (None, None) => None,
+    };
+    let o = Options {
+        input: a.input,
+        out: a.out,
+        alpha: a.alpha,
+        calibrators: a.calibrators,
+        val,
+        change_points: a.change_points,
+        seed: a.seed,
+    };
+    let md = cuqds::calibrate::calibrate(&o).map_err(|e| Failure(e.exit_code(), e.into()))?;
+    println!("{md}");
     Ok(())
 }
 

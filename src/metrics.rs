@@ -264,37 +264,7 @@ pub fn half_width(q: f64, sigma_scalar: f64) -> f64 {
 
 pub fn calibration_metrics(c: &CalibrationInput) -> Metrics {
     let n = c.scores.len();
-    let covered: Vec<bool> = c
-        .scores
-        .iter()
-        .zip(c.thresholds)
-        .map(|(&s, &q)| !is_miss(s, q))
-        .collect();
-    let misses: Vec<bool> = covered.iter().map(|&c| !c).collect();
-    let cr = mean(covered.iter().map(|&b| b as u8 as f64));
-    let mut m = Metrics::default();
-    m.push("cr", cr);
-    m.push("coverage_gap", cr.map(|cr| (cr - (1.0 - c.alpha)).abs()));
-    // Coverage per quarter of the stream: shows how coverage moves under the shift.
-    for qi in 0..4 {
-        let (a, b) = (qi * n / 4, (qi + 1) * n / 4);
-        m.push(
-            format!("cr_q{}", qi + 1),
-            mean(covered[a..b].iter().map(|&x| x as u8 as f64)),
-        );
-    }
-    m.push("lce_20", local_coverage_error(&misses, c.alpha, 20));
-    m.push("lce_100", local_coverage_error(&misses, c.alpha, 100));
-    m.push(
-        "longest_miss_run",
-        (n > 0).then(|| longest_miss_run(&misses) as f64),
-    );
-    m.push(
-        "recovery_steps",
-        mean(c.change_points.iter().filter_map(|&cp| {
-            recovery_time(&misses, cp, c.alpha, RECOVERY_WINDOW, RECOVERY_TOLERANCE)
-        })),
-    );
+    let mut m = coverage_metrics(c.alpha, c.scores, c.thresholds, c.change_points);
     let j = c.pred_len;
     let nll = |unit: bool| {
         mean((0..n).map(|i| {
@@ -304,9 +274,58 @@ pub fn calibration_metrics(c: &CalibrationInput) -> Metrics {
     };
     m.push("nll", nll(false));
     m.push("nll_raw", nll(true));
-    let mut widths: Vec<f64> = (0..n)
-        .map(|i| half_width(c.thresholds[i], c.sigma.scalar(i)))
+    m.extend(width_metrics(
+        c.thresholds,
+        (0..n).map(|i| half_width(c.thresholds[i], c.sigma.scalar(i))),
+    ));
+    m
+}
+
+/// The metrics that need only the score stream and the thresholds: CR, gap, coverage
+/// per quarter, LCE_20, LCE_100, longest miss run, recovery time.
+pub fn coverage_metrics(
+    alpha: f64,
+    scores: &[f64],
+    thresholds: &[f64],
+    change_points: &[usize],
+) -> Metrics {
+    let n = scores.len();
+    let misses: Vec<bool> = scores
+        .iter()
+        .zip(thresholds)
+        .map(|(&s, &q)| is_miss(s, q))
         .collect();
+    let cr = mean(misses.iter().map(|&b| (!b) as u8 as f64));
+    let mut m = Metrics::default();
+    m.push("cr", cr);
+    m.push("coverage_gap", cr.map(|cr| (cr - (1.0 - alpha)).abs()));
+    // Coverage per quarter of the stream: shows how coverage moves under the shift.
+    for qi in 0..4 {
+        let (a, b) = (qi * n / 4, (qi + 1) * n / 4);
+        m.push(
+            format!("cr_q{}", qi + 1),
+            mean(misses[a..b].iter().map(|&x| (!x) as u8 as f64)),
+        );
+    }
+    m.push("lce_20", local_coverage_error(&misses, alpha, 20));
+    m.push("lce_100", local_coverage_error(&misses, alpha, 100));
+    m.push(
+        "longest_miss_run",
+        (n > 0).then(|| longest_miss_run(&misses) as f64),
+    );
+    m.push(
+        "recovery_steps",
+        mean(change_points.iter().filter_map(|&cp| {
+            recovery_time(&misses, cp, alpha, RECOVERY_WINDOW, RECOVERY_TOLERANCE)
+        })),
+    );
+    m
+}
+
+/// Half-width mean / median / p90 and the share of infinite intervals.
+pub fn width_metrics(thresholds: &[f64], half_widths: impl Iterator<Item = f64>) -> Metrics {
+    let mut m = Metrics::default();
+    let mut widths: Vec<f64> = half_widths.collect();
     m.push("half_width_mean", mean(widths.iter().copied()));
     widths.sort_by(f64::total_cmp);
     m.push("half_width_median", quantile_sorted(&widths, 0.5));
@@ -314,7 +333,7 @@ pub fn calibration_metrics(c: &CalibrationInput) -> Metrics {
     m.push(
         "infinite_share",
         mean(
-            c.thresholds
+            thresholds
                 .iter()
                 .map(|q| (q.is_infinite() && *q > 0.0) as u8 as f64),
         ),

@@ -1,0 +1,722 @@
+//! `cuqds calibrate`: run calibrators on an external score stream, without any model.
+//!
+//! Input: a Parquet or CSV file (by extension) with one row per step, in stream order:
+//! * `score` (required, numeric): the nonconformity score s_t; `inf` is allowed (always
+//!   a miss for a finite threshold), NaN and missing values are not;
+//! * `sigma` (optional, numeric, finite and > 0): the scale; half-widths are
+//!   q·sigma, else q itself (score units);
+//! * `split` (optional, `val` / `validation` or `test`): which stream a row belongs to;
+//!   without it the first `--val N` rows (or the first ⌊F·n⌋ rows for
+//!   `--val-fraction F`) are the validation stream and the rest the test stream.
+//!
+//! Each calibrator runs over the validation stream, then `start_test`, then the test
+//! stream (reading q_{t-1} before observing s_t), exactly as in the pipeline. Output
+//! directory: `cells/<i>-<name>/steps.parquet` (step, score, sigma, q, covered,
+//! half_width), `summary.parquet` / `summary.json` (one row per calibrator, every
+//! coverage and width metric), `timings.json` (ns/step) and `tables.md` (the league
+//! table).
+use crate::metrics::{self, Metrics};
+use crate::output::{self, json_metric, metric_names, Column, OutputError};
+use crate::tables;
+use cuqds_contract::{is_miss, BuildCtx, PluginSpec, Problems};
+use cuqds_plugins::CALIBRATORS;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrateError {
+    /// Bad input data: file, location (row / line / column) and reason.
+    #[error("{file}{}: {reason}", location.as_ref().map(|l| format!(": {l}")).unwrap_or_default())]
+    Input {
+        file: String,
+        location: Option<String>,
+        reason: String,
+    },
+    /// Bad options or calibrator specifications.
+    #[error("{0}")]
+    Options(String),
+    #[error("{0}")]
+    Config(Problems),
+    #[error("{0}")]
+    Output(#[from] OutputError),
+}
+
+impl CalibrateError {
+    /// 2 for bad input or options, 1 for failures writing the outputs.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            CalibrateError::Output(_) => 1,
+            _ => 2,
+        }
+    }
+}
+
+fn bad(file: &Path, location: Option<String>, reason: impl Into<String>) -> CalibrateError {
+    CalibrateError::Input {
+        file: file.display().to_string(),
+        location,
+        reason: reason.into(),
+    }
+}
+
+/// How the rows are split into validation and test streams when there is no `split`
+/// column.
+#[derive(Debug, Clone, Copy)]
+pub enum ValSplit {
+    Rows(usize),
+    Fraction(f64),
+}
+
+pub struct Options {
+    pub input: PathBuf,
+    pub out: PathBuf,
+    pub alpha: f64,
+    /// Calibrator specifications: a registry name or a YAML `{name, params}` mapping;
+    /// empty = every registered calibrator with its defaults.
+    pub calibrators: Vec<String>,
+    pub val: Option<ValSplit>,
+    /// Known change points, as test-step indices (for recovery times).
+    pub change_points: Vec<usize>,
+    pub seed: u64,
+}
+
+/// The parsed input: one entry per row.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct ScoreTable {
+    pub score: Vec<f64>,
+    pub sigma: Option<Vec<f64>>,
+    /// true = validation row.
+    pub is_val: Option<Vec<bool>>,
+}
+
+/// The two streams.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Streams {
+    pub val: Vec<f64>,
+    pub test: Vec<f64>,
+    pub test_sigma: Option<Vec<f64>>,
+}
+
+/// What one calibrator produced on the test stream.
+pub struct CalibratorResult {
+    pub label: String,
+    pub dir_name: String,
+    pub thresholds: Vec<f64>,
+    pub metrics: Metrics,
+    pub ns_per_step: f64,
+}
+
+/// Read a Parquet or CSV score file (chosen by extension).
+pub fn read_scores(path: &Path) -> Result<ScoreTable, CalibrateError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    match ext.as_deref() {
+        Some("csv") => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
+            parse_csv(path, &text)
+        }
+        Some("parquet") | Some("pq") => read_parquet(path),
+        _ => Err(bad(
+            path,
+            None,
+            "unknown file type: expected a .csv or .parquet file",
+        )),
+    }
+}
+
+fn parse_split(path: &Path, loc: String, v: &str) -> Result<bool, CalibrateError> {
+    match v.trim().to_ascii_lowercase().as_str() {
+        "val" | "validation" => Ok(true),
+        "test" => Ok(false),
+        other => Err(bad(
+            path,
+            Some(loc),
+            format!("column `split`: expected `val` or `test`, found `{other}`"),
+        )),
+    }
+}
+
+fn check_value(path: &Path, loc: String, col: &str, v: f64) -> Result<f64, CalibrateError> {
+    match col {
+        "score" if v.is_nan() => Err(bad(path, Some(loc), "column `score`: NaN is not a score")),
+        "sigma" if !(v.is_finite() && v > 0.0) => Err(bad(
+            path,
+            Some(loc),
+            format!("column `sigma`: expected a finite number > 0, found {v}"),
+        )),
+        _ => Ok(v),
+    }
+}
+
+/// Split one CSV line into fields; double quotes may enclose a field ("" is a quote).
+fn csv_fields(line: &str) -> Result<Vec<String>, String> {
+    let mut out = Vec::new();
+    let mut cur = String::new();
+    let mut chars = line.chars().peekable();
+    let mut quoted = false;
+    while let Some(c) = chars.next() {
+        match (c, quoted) {
+            ('"', true) if chars.peek() == Some(&'"') => {
+                cur.push('"');
+                chars.next();
+            }
+            ('"', true) => quoted = false,
+            ('"', false) if cur.trim().is_empty() => {
+                cur.clear();
+                quoted = true;
+            }
+            (',', false) => out.push(std::mem::take(&mut cur)),
+            (c, _) => cur.push(c),
+        }
+    }
+    if quoted {
+        return Err("unterminated quoted field".into());
+    }
+    out.push(cur);
+    Ok(out.into_iter().map(|f| f.trim().to_string()).collect())
+}
+
+pub fn parse_csv(path: &Path, text: &str) -> Result<ScoreTable, CalibrateError> {
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let Some((hline, header)) = lines.next() else {
+        return Err(bad(path, None, "the file is empty (expected a header line)"));
+    };
+    let header = csv_fields(header.trim_start_matches('\u{feff}'))
+        .map_err(|e| bad(path, Some(format!("line {}", hline + 1)), e))?;
+    let find = |name: &str| header.iter().position(|h| h == name);
+    let Some(score_col) = find("score") else {
+        return Err(bad(
+            path,
+            Some(format!("line {}", hline + 1)),
+            format!(
+                "no `score` column in the header (found: {})",
+                header.join(", ")
+            ),
+        ));
+    };
+    let (sigma_col, split_col) = (find("sigma"), find("split"));
+    let mut t = ScoreTable {
+        sigma: sigma_col.map(|_| Vec::new()),
+        is_val: split_col.map(|_| Vec::new()),
+        ..ScoreTable::default()
+    };
+    for (i, line) in lines {
+        let loc = |col: &str| format!("line {}, column `{col}`", i + 1);
+        let f = csv_fields(line).map_err(|e| bad(path, Some(format!("line {}", i + 1)), e))?;
+        if f.len() != header.len() {
+            return Err(bad(
+                path,
+                Some(format!("line {}", i + 1)),
+                format!("{} fields, the header has {}", f.len(), header.len()),
+            ));
+        }
+        let num = |col: usize, name: &str| -> Result<f64, CalibrateError> {
+            let v: f64 = f[col].parse().map_err(|_| {
+                bad(
+                    path,
+                    Some(loc(name)),
+                    format!("expected a number, found `{}`", f[col]),
+                )
+            })?;
+            check_value(path, format!("line {}", i + 1), name, v)
+        };
+        t.score.push(num(score_col, "score")?);
+        if let (Some(c), Some(v)) = (sigma_col, t.sigma.as_mut()) {
+            v.push(num(c, "sigma")?);
+        }
+        if let (Some(c), Some(v)) = (split_col, t.is_val.as_mut()) {
+            v.push(parse_split(path, format!("line {}", i + 1), &f[c])?);
+        }
+    }
+    Ok(t)
+}
+
+fn read_parquet(path: &Path) -> Result<ScoreTable, CalibrateError> {
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::{DataType, Float64Type};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let file = std::fs::File::open(path).map_err(|e| bad(path, None, format!("cannot open: {e}")))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
+    let schema = builder.schema().clone();
+    let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+    if !names.contains(&"score") {
+        return Err(bad(
+            path,
+            None,
+            format!("no `score` column (found: {})", names.join(", ")),
+        ));
+    }
+    let has = |n: &str| names.contains(&n);
+    let mut t = ScoreTable {
+        sigma: has("sigma").then(Vec::new),
+        is_val: has("split").then(Vec::new),
+        ..ScoreTable::default()
+    };
+    let reader = builder
+        .build()
+        .map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
+    let mut row0 = 0usize;
+    for batch in reader {
+        let batch = batch.map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
+        let numeric = |name: &str| -> Result<Vec<f64>, CalibrateError> {
+            let col = batch.column_by_name(name).expect("column in the schema");
+            if !col.data_type().is_numeric() {
+                return Err(bad(
+                    path,
+                    Some(format!("column `{name}`")),
+                    format!("expected a numeric column, found {}", col.data_type()),
+                ));
+            }
+            let f = arrow::compute::cast(col, &DataType::Float64)
+                .map_err(|e| bad(path, Some(format!("column `{name}`")), e.to_string()))?;
+            let f = f.as_primitive::<Float64Type>();
+            (0..f.len())
+                .map(|i| {
+                    let loc = format!("row {}, column `{name}`", row0 + i + 1);
+                    if f.is_null(i) {
+                        return Err(bad(path, Some(loc), "missing value"));
+                    }
+                    check_value(path, format!("row {}", row0 + i + 1), name, f.value(i))
+                })
+                .collect()
+        };
+        t.score.extend(numeric("score")?);
+        if let Some(v) = t.sigma.as_mut() {
+            v.extend(numeric("sigma")?);
+        }
+        if let Some(v) = t.is_val.as_mut() {
+            let col = batch.column_by_name("split").expect("column in the schema");
+            let s = arrow::compute::cast(col, &DataType::Utf8).map_err(|_| {
+                bad(
+                    path,
+                    Some("column `split`".into()),
+                    format!("expected a string column, found {}", col.data_type()),
+                )
+            })?;
+            let s = s.as_string::<i32>();
+            for i in 0..s.len() {
+                let loc = format!("row {}, column `split`", row0 + i + 1);
+                if s.is_null(i) {
+                    return Err(bad(path, Some(loc), "missing value"));
+                }
+                v.push(parse_split(path, format!("row {}", row0 + i + 1), s.value(i))?);
+            }
+        }
+        row0 += batch.num_rows();
+    }
+    Ok(t)
+}
+
+/// Split rows into the validation and test streams.
+pub fn split_streams(
+    path: &Path,
+    t: &ScoreTable,
+    val: Option<ValSplit>,
+) -> Result<Streams, CalibrateError> {
+    let n = t.score.len();
+    let is_val: Vec<bool> = match (&t.is_val, val) {
+        (Some(_), Some(_)) => {
+            return Err(CalibrateError::Options(format!(
+                "{}: the file has a `split` column; --val / --val-fraction would override it (drop one)",
+                path.display()
+            )))
+        }
+        (Some(v), None) => v.clone(),
+        (None, Some(ValSplit::Rows(k))) => {
+            if k > n {
+                return Err(CalibrateError::Options(format!(
+                    "--val {k}: the file has only {n} rows"
+                )));
+            }
+            (0..n).map(|i| i < k).collect()
+        }
+        (None, Some(ValSplit::Fraction(f))) => {
+            if !(0.0..1.0).contains(&f) {
+                return Err(CalibrateError::Options(format!(
+                    "--val-fraction {f}: expected a number in [0, 1)"
+                )));
+            }
+            let k = (f * n as f64).floor() as usize;
+            (0..n).map(|i| i < k).collect()
+        }
+        (None, None) => {
+            return Err(CalibrateError::Options(format!(
+                "{}: no `split` column; say which rows are validation with --val N or --val-fraction F",
+                path.display()
+            )))
+        }
+    };
+    let mut s = Streams {
+        test_sigma: t.sigma.as_ref().map(|_| Vec::new()),
+        ..Streams::default()
+    };
+    for i in 0..n {
+        if is_val[i] {
+            s.val.push(t.score[i]);
+        } else {
+            s.test.push(t.score[i]);
+            if let (Some(out), Some(sig)) = (s.test_sigma.as_mut(), &t.sigma) {
+                out.push(sig[i]);
+            }
+        }
+    }
+    if s.test.is_empty() {
+        return Err(bad(path, None, "the test stream is empty (no `test` rows)"));
+    }
+    Ok(s)
+}
+
+/// Parse a calibrator specification: a bare registry name or a YAML mapping.
+pub fn parse_spec(text: &str) -> Result<PluginSpec, CalibrateError> {
+    let trimmed = text.trim();
+    if !trimmed.starts_with('{') {
+        return Ok(PluginSpec::named(trimmed));
+    }
+    serde_yaml::from_str(trimmed).map_err(|e| {
+        CalibrateError::Options(format!(
+            "--calibrator `{text}`: expected a name or {{name: ..., params: {{...}}}}: {e}"
+        ))
+    })
+}
+
+/// Run every calibrator over the streams.
+pub fn run_calibrators(
+    specs: &[PluginSpec],
+    s: &Streams,
+    alpha: f64,
+    seed: u64,
+    change_points: &[usize],
+) -> Result<Vec<CalibratorResult>, CalibrateError> {
+    let mut problems = Problems::default();
+    let mut built = Vec::new();
+    for (i, spec) in specs.iter().enumerate() {
+        let ctx = BuildCtx {
+            path: format!("calibrator[{i}]"),
+            alpha,
+            seed,
+            base_dir: Path::new("."),
+        };
+        match CALIBRATORS.build(spec, &ctx) {
+            Ok(c) => built.push((spec, c)),
+            Err(p) => problems.0.extend(p.0),
+        }
+    }
+    if !problems.is_empty() {
+        return Err(CalibrateError::Config(problems));
+    }
+    let mut out = Vec::new();
+    for (i, (spec, mut cal)) in built.into_iter().enumerate() {
+        let mut q = Vec::with_capacity(s.val.len().max(s.test.len()));
+        cal.run(&s.val, &mut q);
+        cal.start_test();
+        q.clear();
+        let t0 = Instant::now();
+        cal.run(&s.test, &mut q);
+        let ns = t0.elapsed().as_nanos() as f64 / s.test.len().max(1) as f64;
+        let mut m = metrics::coverage_metrics(alpha, &s.test, &q, change_points);
+        m.extend(metrics::width_metrics(
+            &q,
+            (0..q.len()).map(|t| {
+                metrics::half_width(q[t], s.test_sigma.as_ref().map_or(1.0, |v| v[t]))
+            }),
+        ));
+        let label = spec_label(spec);
+        out.push(CalibratorResult {
+            dir_name: format!("{:02}-{}", i, spec.name),
+            label,
+            thresholds: q,
+            metrics: m,
+            ns_per_step: ns,
+        });
+    }
+    Ok(out)
+}
+
+fn spec_label(spec: &PluginSpec) -> String {
+    if spec.params.is_null() {
+        spec.name.clone()
+    } else {
+        let p = serde_json::to_string(&spec.params).unwrap_or_default();
+        format!("{} {}", spec.name, p)
+    }
+}
+
+/// The whole subcommand: read, split, run, write. Returns the league table (Markdown).
+pub fn calibrate(o: &Options) -> Result<String, CalibrateError> {
+    if !(o.alpha > 0.0 && o.alpha < 1.0) {
+        return Err(CalibrateError::Options(format!(
+            "--alpha {}: expected a number in (0, 1)",
+            o.alpha
+        )));
+    }
+    let table = read_scores(&o.input)?;
+    let streams = split_streams(&o.input, &table, o.val)?;
+    if let Some(&cp) = o.change_points.iter().find(|&&c| c >= streams.test.len()) {
+        return Err(CalibrateError::Options(format!(
+            "--change-point {cp}: the test stream has {} steps",
+            streams.test.len()
+        )));
+    }
+    let specs: Vec<PluginSpec> = if o.calibrators.is_empty() {
+        CALIBRATORS.names().map(PluginSpec::named).collect()
+    } else {
+        o.calibrators
+            .iter()
+            .map(|c| parse_spec(c))
+            .collect::<Result<_, _>>()?
+    };
+    let results = run_calibrators(&specs, &streams, o.alpha, o.seed, &o.change_points)?;
+    write_outputs(o, &streams, &results)
+}
+
+fn write_outputs(
+    o: &Options,
+    s: &Streams,
+    results: &[CalibratorResult],
+) -> Result<String, CalibrateError> {
+    let n = s.test.len();
+    for r in results {
+        let mut cols = vec![
+            ("step".to_string(), Column::U64((0..n as u64).collect())),
+            (
+                "score".into(),
+                Column::F64(s.test.iter().map(|&v| Some(v)).collect()),
+            ),
+            (
+                "q".into(),
+                Column::F64(r.thresholds.iter().map(|&v| Some(v)).collect()),
+            ),
+            (
+                "covered".into(),
+                Column::Bool(
+                    (0..n)
+                        .map(|i| Some(!is_miss(s.test[i], r.thresholds[i])))
+                        .collect(),
+                ),
+            ),
+            (
+                "half_width".into(),
+                Column::F64(
+                    (0..n)
+                        .map(|i| {
+                            let sg = s.test_sigma.as_ref().map_or(1.0, |v| v[i]);
+                            Some(metrics::half_width(r.thresholds[i], sg))
+                        })
+                        .collect(),
+                ),
+            ),
+        ];
+        // Without sigma there is no sigma column (rather than one of nulls), so that a
+        // steps file can be read back as input.
+        if let Some(sg) = &s.test_sigma {
+            cols.insert(
+                2,
+                ("sigma".into(), Column::F64(sg.iter().map(|&v| Some(v)).collect())),
+            );
+        }
+        let meta = vec![
+            ("cuqds.calibrator".to_string(), r.label.clone()),
+            ("cuqds.input".to_string(), o.input.display().to_string()),
+            ("cuqds.alpha".to_string(), o.alpha.to_string()),
+            (
+                "cuqds.version".to_string(),
+                env!("CARGO_PKG_VERSION").to_string(),
+            ),
+        ];
+        output::write_parquet(
+            &o.out.join("cells").join(&r.dir_name).join("steps.parquet"),
+            cols,
+            meta,
+        )?;
+    }
+    let names = metric_names(results.iter().map(|r| &r.metrics));
+    let mut cols: Vec<(String, Column)> = vec![(
+        "calibrator".into(),
+        Column::Str(results.iter().map(|r| r.label.clone()).collect()),
+    )];
+    for name in &names {
+        cols.push((
+            name.clone(),
+            Column::F64(results.iter().map(|r| r.metrics.get(name)).collect()),
+        ));
+    }
+    output::write_parquet(
+        &o.out.join("summary.parquet"),
+        cols,
+        vec![("cuqds.input".into(), o.input.display().to_string())],
+    )?;
+    let json: Vec<serde_json::Value> = results
+        .iter()
+        .map(|r| {
+            let m: serde_json::Map<String, serde_json::Value> = r
+                .metrics
+                .0
+                .iter()
+                .map(|(k, v)| (k.clone(), json_metric(*v)))
+                .collect();
+            serde_json::json!({ "calibrator": r.label, "cell": r.dir_name, "metrics": m })
+        })
+        .collect();
+    output::write_text(
+        &o.out.join("summary.json"),
+        &(serde_json::to_string_pretty(&json).unwrap_or_default() + "\n"),
+    )?;
+    let timings: serde_json::Map<String, serde_json::Value> = results
+        .iter()
+        .map(|r| (r.dir_name.clone(), json_metric(Some(r.ns_per_step))))
+        .collect();
+    output::write_text(
+        &o.out.join("timings.json"),
+        &(serde_json::to_string_pretty(&timings).unwrap_or_default() + "\n"),
+    )?;
+    let with_time: Vec<Metrics> = results
+        .iter()
+        .map(|r| {
+            let mut m = r.metrics.clone();
+            m.push("ns_per_step", Some(r.ns_per_step));
+            m
+        })
+        .collect();
+    let rows: Vec<(Vec<String>, &Metrics)> = results
+        .iter()
+        .zip(&with_time)
+        .map(|(r, m)| (vec![r.label.clone()], m))
+        .collect();
+    let md = format!(
+        "# cuqds calibrate: {}\n\n{} validation and {} test steps, alpha = {}\n\n{}\n",
+        o.input.display(),
+        s.val.len(),
+        n,
+        o.alpha,
+        tables::markdown(
+            &["calibrator".to_string()],
+            &rows,
+            &[
+                "cr",
+                "coverage_gap",
+                "lce_20",
+                "lce_100",
+                "longest_miss_run",
+                "recovery_steps",
+                "half_width_mean",
+                "half_width_median",
+                "half_width_p90",
+                "infinite_share",
+                "ns_per_step",
+            ],
+        )
+    );
+    output::write_text(&o.out.join("tables.md"), &md)?;
+    Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p() -> &'static Path {
+        Path::new("in.csv")
+    }
+
+    #[test]
+    fn csv_with_split_and_sigma() {
+        let t = parse_csv(
+            p(),
+            "score,sigma,split\n1.5,2,val\n\"2\",1,test\ninf,0.5,test\n",
+        )
+        .unwrap();
+        assert_eq!(t.score, vec![1.5, 2.0, f64::INFINITY]);
+        assert_eq!(t.sigma, Some(vec![2.0, 1.0, 0.5]));
+        let s = split_streams(p(), &t, None).unwrap();
+        assert_eq!((s.val.len(), s.test.len()), (1, 2));
+        assert_eq!(s.test_sigma, Some(vec![1.0, 0.5]));
+    }
+
+    #[test]
+    fn bad_rows_name_line_column_and_reason() {
+        let e = parse_csv(p(), "score\n1\nabc\n").unwrap_err().to_string();
+        assert!(e.contains("in.csv") && e.contains("line 3") && e.contains("`score`") && e.contains("abc"), "{e}");
+        let e = parse_csv(p(), "x,y\n1,2\n").unwrap_err().to_string();
+        assert!(e.contains("no `score` column"), "{e}");
+        let e = parse_csv(p(), "score,sigma\n1,0\n").unwrap_err().to_string();
+        assert!(e.contains("line 2") && e.contains("sigma"), "{e}");
+        let e = parse_csv(p(), "score,split\n1,train\n").unwrap_err().to_string();
+        assert!(e.contains("`split`") && e.contains("train"), "{e}");
+        let e = parse_csv(p(), "score\nNaN\n").unwrap_err().to_string();
+        assert!(e.contains("NaN"), "{e}");
+        let e = parse_csv(p(), "score,sigma\n1\n").unwrap_err().to_string();
+        assert!(e.contains("1 fields, the header has 2"), "{e}");
+    }
+
+    #[test]
+    fn val_options() {
+        let t = parse_csv(p(), "score\n1\n2\n3\n4\n").unwrap();
+        let s = split_streams(p(), &t, Some(ValSplit::Fraction(0.5))).unwrap();
+        assert_eq!((s.val, s.test), (vec![1.0, 2.0], vec![3.0, 4.0]));
+        assert!(split_streams(p(), &t, None).is_err());
+        assert!(split_streams(p(), &t, Some(ValSplit::Rows(4))).is_err(), "empty test");
+        assert!(split_streams(p(), &t, Some(ValSplit::Rows(9))).is_err());
+        let ts = parse_csv(p(), "score,split\n1,val\n2,test\n").unwrap();
+        assert!(split_streams(p(), &ts, Some(ValSplit::Rows(1))).is_err());
+    }
+
+    #[test]
+    fn end_to_end_on_csv_and_parquet() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("s.csv");
+        let mut text = String::from("score,split\n");
+        for i in 0..400 {
+            let split = if i < 100 { "val" } else { "test" };
+            text.push_str(&format!("{},{split}\n", (i * 37 % 101) as f64 / 10.0));
+        }
+        std::fs::write(&csv, text).unwrap();
+        let o = Options {
+            input: csv.clone(),
+            out: dir.path().join("out"),
+            alpha: 0.1,
+            calibrators: vec!["split_cp".into(), "{name: aci, params: {clipped: true}}".into()],
+            val: None,
+            change_points: vec![100],
+            seed: 0,
+        };
+        let md = calibrate(&o).unwrap();
+        assert!(md.contains("split_cp") && md.contains("aci {\"clipped\":true}"), "{md}");
+        assert!(o.out.join("cells/01-aci/steps.parquet").exists());
+        // The per-step file written for the CSV, read back as input, gives the same
+        // results (score column, test rows only → --val 0).
+        let o2 = Options {
+            input: o.out.join("cells/00-split_cp/steps.parquet"),
+            out: dir.path().join("out2"),
+            val: Some(ValSplit::Rows(0)),
+            calibrators: vec!["window_cp".into()],
+            change_points: vec![],
+            ..o
+        };
+        let t = read_scores(&o2.input).unwrap();
+        assert_eq!(t.score.len(), 300);
+        assert_eq!(t.sigma, None);
+        let md2 = calibrate(&o2).unwrap();
+        assert!(md2.contains("window_cp"), "{md2}");
+        // A Parquet file with a null score names the row and column.
+        let bad_pq = dir.path().join("bad.parquet");
+        crate::output::write_parquet(
+            &bad_pq,
+            vec![("score".into(), Column::F64(vec![Some(1.0), None]))],
+            vec![],
+        )
+        .unwrap();
+        let e = read_scores(&bad_pq).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        let e = e.to_string();
+        assert!(e.contains("bad.parquet") && e.contains("row 2") && e.contains("`score`"), "{e}");
+        let e = read_scores(&dir.path().join("x.txt")).unwrap_err().to_string();
+        assert!(e.contains(".csv or .parquet"), "{e}");
+    }
+}
