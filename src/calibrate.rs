@@ -185,7 +185,11 @@ pub fn parse_csv(path: &Path, text: &str) -> Result<ScoreTable, CalibrateError> 
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty());
     let Some((hline, header)) = lines.next() else {
-        return Err(bad(path, None, "the file is empty (expected a header line)"));
+        return Err(bad(
+            path,
+            None,
+            "the file is empty (expected a header line)",
+        ));
     };
     let header = csv_fields(header.trim_start_matches('\u{feff}'))
         .map_err(|e| bad(path, Some(format!("line {}", hline + 1)), e))?;
@@ -241,7 +245,8 @@ fn read_parquet(path: &Path) -> Result<ScoreTable, CalibrateError> {
     use arrow::array::{Array, AsArray};
     use arrow::datatypes::{DataType, Float64Type};
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let file = std::fs::File::open(path).map_err(|e| bad(path, None, format!("cannot open: {e}")))?;
+    let file =
+        std::fs::File::open(path).map_err(|e| bad(path, None, format!("cannot open: {e}")))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
     let schema = builder.schema().clone();
@@ -306,7 +311,11 @@ fn read_parquet(path: &Path) -> Result<ScoreTable, CalibrateError> {
                 if s.is_null(i) {
                     return Err(bad(path, Some(loc), "missing value"));
                 }
-                v.push(parse_split(path, format!("row {}", row0 + i + 1), s.value(i))?);
+                v.push(parse_split(
+                    path,
+                    format!("row {}", row0 + i + 1),
+                    s.value(i),
+                )?);
             }
         }
         row0 += batch.num_rows();
@@ -423,9 +432,8 @@ pub fn run_calibrators(
         let mut m = metrics::coverage_metrics(alpha, &s.test, &q, change_points);
         m.extend(metrics::width_metrics(
             &q,
-            (0..q.len()).map(|t| {
-                metrics::half_width(q[t], s.test_sigma.as_ref().map_or(1.0, |v| v[t]))
-            }),
+            (0..q.len())
+                .map(|t| metrics::half_width(q[t], s.test_sigma.as_ref().map_or(1.0, |v| v[t]))),
         ));
         let label = spec_label(spec);
         out.push(CalibratorResult {
@@ -518,7 +526,10 @@ fn write_outputs(
         if let Some(sg) = &s.test_sigma {
             cols.insert(
                 2,
-                ("sigma".into(), Column::F64(sg.iter().map(|&v| Some(v)).collect())),
+                (
+                    "sigma".into(),
+                    Column::F64(sg.iter().map(|&v| Some(v)).collect()),
+                ),
             );
         }
         let meta = vec![
@@ -642,12 +653,22 @@ mod tests {
     #[test]
     fn bad_rows_name_line_column_and_reason() {
         let e = parse_csv(p(), "score\n1\nabc\n").unwrap_err().to_string();
-        assert!(e.contains("in.csv") && e.contains("line 3") && e.contains("`score`") && e.contains("abc"), "{e}");
+        assert!(
+            e.contains("in.csv")
+                && e.contains("line 3")
+                && e.contains("`score`")
+                && e.contains("abc"),
+            "{e}"
+        );
         let e = parse_csv(p(), "x,y\n1,2\n").unwrap_err().to_string();
         assert!(e.contains("no `score` column"), "{e}");
-        let e = parse_csv(p(), "score,sigma\n1,0\n").unwrap_err().to_string();
+        let e = parse_csv(p(), "score,sigma\n1,0\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 2") && e.contains("sigma"), "{e}");
-        let e = parse_csv(p(), "score,split\n1,train\n").unwrap_err().to_string();
+        let e = parse_csv(p(), "score,split\n1,train\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("`split`") && e.contains("train"), "{e}");
         let e = parse_csv(p(), "score\nNaN\n").unwrap_err().to_string();
         assert!(e.contains("NaN"), "{e}");
@@ -661,7 +682,10 @@ mod tests {
         let s = split_streams(p(), &t, Some(ValSplit::Fraction(0.5))).unwrap();
         assert_eq!((s.val, s.test), (vec![1.0, 2.0], vec![3.0, 4.0]));
         assert!(split_streams(p(), &t, None).is_err());
-        assert!(split_streams(p(), &t, Some(ValSplit::Rows(4))).is_err(), "empty test");
+        assert!(
+            split_streams(p(), &t, Some(ValSplit::Rows(4))).is_err(),
+            "empty test"
+        );
         assert!(split_streams(p(), &t, Some(ValSplit::Rows(9))).is_err());
         let ts = parse_csv(p(), "score,split\n1,val\n2,test\n").unwrap();
         assert!(split_streams(p(), &ts, Some(ValSplit::Rows(1))).is_err());
@@ -681,13 +705,19 @@ mod tests {
             input: csv.clone(),
             out: dir.path().join("out"),
             alpha: 0.1,
-            calibrators: vec!["split_cp".into(), "{name: aci, params: {clipped: true}}".into()],
+            calibrators: vec![
+                "split_cp".into(),
+                "{name: aci, params: {clipped: true}}".into(),
+            ],
             val: None,
             change_points: vec![100],
             seed: 0,
         };
         let md = calibrate(&o).unwrap();
-        assert!(md.contains("split_cp") && md.contains("aci {\"clipped\":true}"), "{md}");
+        assert!(
+            md.contains("split_cp") && md.contains("aci {\"clipped\":true}"),
+            "{md}"
+        );
         assert!(o.out.join("cells/01-aci/steps.parquet").exists());
         // The per-step file written for the CSV, read back as input, gives the same
         // results (score column, test rows only → --val 0).
@@ -715,8 +745,13 @@ mod tests {
         let e = read_scores(&bad_pq).unwrap_err();
         assert_eq!(e.exit_code(), 2);
         let e = e.to_string();
-        assert!(e.contains("bad.parquet") && e.contains("row 2") && e.contains("`score`"), "{e}");
-        let e = read_scores(&dir.path().join("x.txt")).unwrap_err().to_string();
+        assert!(
+            e.contains("bad.parquet") && e.contains("row 2") && e.contains("`score`"),
+            "{e}"
+        );
+        let e = read_scores(&dir.path().join("x.txt"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains(".csv or .parquet"), "{e}");
     }
 }

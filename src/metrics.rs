@@ -232,7 +232,13 @@ pub fn longest_miss_run(misses: &[bool]) -> usize {
 /// Recovery time after change point `cp` (see the module docs); None when fewer than
 /// `window` steps follow the change, +inf when the miss rate never gets back within
 /// `alpha + tol`.
-pub fn recovery_time(misses: &[bool], cp: usize, alpha: f64, window: usize, tol: f64) -> Option<f64> {
+pub fn recovery_time(
+    misses: &[bool],
+    cp: usize,
+    alpha: f64,
+    window: usize,
+    tol: f64,
+) -> Option<f64> {
     let w = window.max(1);
     if cp + w > misses.len() {
         return None;
@@ -433,7 +439,10 @@ mod tests {
         });
         assert_eq!(m.get("longest_miss_run"), Some(1.0));
         assert_eq!(m.get("lce_20"), None, "shorter than the window");
-        assert!(m.0.iter().any(|(n, v)| n == "recovery_steps" && v.is_none()));
+        assert!(m
+            .0
+            .iter()
+            .any(|(n, v)| n == "recovery_steps" && v.is_none()));
         assert_eq!(m.get("cr"), Some(0.5));
         assert_eq!(m.get("coverage_gap"), Some(0.0));
         assert_eq!(m.get("infinite_share"), Some(0.25));
@@ -471,8 +480,14 @@ mod tests {
         // at 199, so recovery = 25.
         assert_eq!(recovery_time(&m, 100, 0.1, w, 0.05), Some(25.0));
         // Unaffected: 0. Never recovering: +inf. Too close to the end: None.
-        assert_eq!(recovery_time(&vec![false; 500], 100, 0.1, w, 0.05), Some(0.0));
-        assert_eq!(recovery_time(&vec![true; 500], 100, 0.1, w, 0.05), Some(f64::INFINITY));
+        assert_eq!(
+            recovery_time(&vec![false; 500], 100, 0.1, w, 0.05),
+            Some(0.0)
+        );
+        assert_eq!(
+            recovery_time(&vec![true; 500], 100, 0.1, w, 0.05),
+            Some(f64::INFINITY)
+        );
         assert_eq!(recovery_time(&m, 950, 0.1, w, 0.05), None);
         let sigma = Sigmas::constant(1000, 1.0);
         let scores: Vec<f64> = m.iter().map(|&x| if x { 2.0 } else { 0.0 }).collect();

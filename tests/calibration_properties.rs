@@ -219,7 +219,12 @@ fn p3_p_control_long_run_error_within_0_01() {
 // Property 4: split conformal on exchangeable data.
 #[test]
 fn p4_split_cp_marginal_coverage() {
-    for (n, alpha, dist) in [(19usize, 0.1, 0u8), (50, 0.1, 1), (99, 0.05, 2), (30, 0.2, 0)] {
+    for (n, alpha, dist) in [
+        (19usize, 0.1, 0u8),
+        (50, 0.1, 1),
+        (99, 0.05, 2),
+        (30, 0.2, 0),
+    ] {
         let seeds = 2000;
         let per_seed_test = 50;
         let draw = |rng: &mut ChaCha8Rng| -> f64 {
@@ -293,8 +298,15 @@ fn p5_quantile_tracker_recovery_does_not_slow_down() {
     let (early, never_early) = recovery("quantile_tracker", 1_000, 20);
     let (late, never_late) = recovery("quantile_tracker", 10_000, 20);
     eprintln!("quantile_tracker recovery: change at 1000 → {early} steps, at 10000 → {late} steps");
-    assert_eq!((never_early, never_late), (0, 0), "the miss rate always gets back within alpha + 0.05");
-    assert!(late <= 1.5 * early, "recovery slowed down: {late} > 1.5 × {early}");
+    assert_eq!(
+        (never_early, never_late),
+        (0, 0),
+        "the miss rate always gets back within alpha + 0.05"
+    );
+    assert!(
+        late <= 1.5 * early,
+        "recovery slowed down: {late} > 1.5 × {early}"
+    );
 }
 
 #[test]
@@ -309,7 +321,10 @@ fn p5_p_control_recovery_recorded() {
     // per miss, so the controller reacts more slowly the later the change comes. This
     // asserts the measured limitation (see the closing note of issue 5): it is slower
     // after the late change than after the early one.
-    assert!(late > early, "expected P-control to slow down as the stream ages: {late} vs {early}");
+    assert!(
+        late > early,
+        "expected P-control to slow down as the stream ages: {late} vs {early}"
+    );
 }
 
 // ---------------------------------------------------------------------------------
@@ -496,6 +511,9 @@ suite! {
 #[test]
 fn p7_the_suite_covers_every_registered_calibrator() {
     for name in CALIBRATORS.names() {
-        assert!(SUITE.contains(&name), "calibrator `{name}` is not in the suite! list");
+        assert!(
+            SUITE.contains(&name),
+            "calibrator `{name}` is not in the suite! list"
+        );
     }
 }

@@ -1,232 +1,170 @@
 //! Shared building blocks of the calibrators (not a plugin): an order-statistics
-//! multiset with O(log n) insert / remove / k-th smallest / rank queries, the
-//! trailing-window score store built on it, and the conformal threshold of a
-//! miscoverage level.
+//! multiset with O(log n) search / k-th smallest / rank queries, the trailing-window
+//! score store built on it, and the conformal threshold of a miscoverage level.
 //!
-//! The multiset is a treap (randomised binary search tree; priorities from a fixed
-//! xorshift sequence, so it is deterministic) stored in an arena of `u32`-linked nodes
-//! with a free list, augmented with subtree sizes. Keys compare with `f64::total_cmp`;
+//! The multiset is a list of sorted blocks (at most `2 · BLOCK` keys each, split when
+//! full) with a Fenwick tree over the block sizes, as in Python's `sortedcontainers`:
+//! a key is located by binary search over the block maxima and inside its block
+//! (O(log n)), the Fenwick tree turns ranks into (block, offset) pairs and back
+//! (O(log(n / BLOCK))), and an insert or removal moves at most 2 · BLOCK contiguous
+//! keys (a bounded memmove, cache-friendly, unlike a pointer tree whose depth of
+//! cache misses dominated at 10^6 keys). The tree is rebuilt only when a block splits
+//! or empties, O(n / BLOCK) every ≥ BLOCK updates. Keys compare with `f64::total_cmp`;
 //! callers pass scores through [`sanitize`] first, so NaN never enters (it would sort
 //! after +inf and could come back out as a NaN threshold).
 use super::split_cp::conformal_rank;
 use std::collections::VecDeque;
 
-const NIL: u32 = u32::MAX;
+const BLOCK: usize = 512;
 
-#[derive(Debug, Clone, Copy)]
-struct Node {
-    key: f64,
-    left: u32,
-    right: u32,
-    size: u32,
-    prio: u32,
-}
-
-/// A multiset of f64 with order statistics, O(log n) expected per operation.
-#[derive(Debug, Clone)]
+/// A multiset of f64 with order statistics.
+#[derive(Debug, Clone, Default)]
 pub struct OrderStats {
-    nodes: Vec<Node>,
-    free: Vec<u32>,
-    root: u32,
-    rng: u64,
-}
-
-impl Default for OrderStats {
-    fn default() -> Self {
-        Self::new()
-    }
+    blocks: Vec<Vec<f64>>,
+    /// Largest key of each block (blocks are never empty).
+    maxes: Vec<f64>,
+    /// Fenwick tree over block sizes (1-based internally).
+    fenwick: Vec<usize>,
+    len: usize,
 }
 
 impl OrderStats {
     pub fn new() -> Self {
-        Self {
-            nodes: Vec::new(),
-            free: Vec::new(),
-            root: NIL,
-            rng: 0x9E37_79B9_7F4A_7C15,
-        }
+        Self::default()
     }
 
     pub fn len(&self) -> usize {
-        self.size(self.root) as usize
+        self.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.root == NIL
+        self.len == 0
     }
 
+    fn rebuild(&mut self) {
+        let m = self.blocks.len();
+        self.fenwick = vec![0; m + 1];
+        for i in 0..m {
+            let j = i + 1;
+            self.fenwick[j] += self.blocks[i].len();
+            let parent = j + (j & j.wrapping_neg());
+            if parent <= m {
+                self.fenwick[parent] += self.fenwick[j];
+            }
+        }
+    }
+
+    fn fenwick_add(&mut self, block: usize, delta: isize) {
+        let mut j = block + 1;
+        while j < self.fenwick.len() {
+            self.fenwick[j] = (self.fenwick[j] as isize + delta) as usize;
+            j += j & j.wrapping_neg();
+        }
+    }
+
+    /// Number of keys in blocks 0..block.
+    fn prefix(&self, block: usize) -> usize {
+        let mut j = block;
+        let mut s = 0;
+        while j > 0 {
+            s += self.fenwick[j];
+            j &= j - 1;
+        }
+        s
+    }
+
+    /// The first block whose maximum is >= key (the last block if none).
     #[inline]
-    fn size(&self, t: u32) -> u32 {
-        if t == NIL {
-            0
-        } else {
-            self.nodes[t as usize].size
-        }
-    }
-
-    #[inline]
-    fn pull(&mut self, t: u32) {
-        let n = self.nodes[t as usize];
-        self.nodes[t as usize].size = 1 + self.size(n.left) + self.size(n.right);
-    }
-
-    fn next_prio(&mut self) -> u32 {
-        self.rng ^= self.rng << 13;
-        self.rng ^= self.rng >> 7;
-        self.rng ^= self.rng << 17;
-        (self.rng >> 32) as u32
-    }
-
-    /// Split `t` into (keys < key, keys >= key).
-    fn split(&mut self, t: u32, key: f64) -> (u32, u32) {
-        if t == NIL {
-            return (NIL, NIL);
-        }
-        if self.nodes[t as usize].key.total_cmp(&key).is_lt() {
-            let (l, r) = self.split(self.nodes[t as usize].right, key);
-            self.nodes[t as usize].right = l;
-            self.pull(t);
-            (t, r)
-        } else {
-            let (l, r) = self.split(self.nodes[t as usize].left, key);
-            self.nodes[t as usize].left = r;
-            self.pull(t);
-            (l, t)
-        }
-    }
-
-    /// Merge two treaps where every key of `a` is <= every key of `b`.
-    fn merge(&mut self, a: u32, b: u32) -> u32 {
-        if a == NIL {
-            return b;
-        }
-        if b == NIL {
-            return a;
-        }
-        if self.nodes[a as usize].prio > self.nodes[b as usize].prio {
-            let r = self.merge(self.nodes[a as usize].right, b);
-            self.nodes[a as usize].right = r;
-            self.pull(a);
-            a
-        } else {
-            let l = self.merge(a, self.nodes[b as usize].left);
-            self.nodes[b as usize].left = l;
-            self.pull(b);
-            b
-        }
-    }
-
-    fn insert_at(&mut self, t: u32, n: u32) -> u32 {
-        if t == NIL {
-            return n;
-        }
-        if self.nodes[n as usize].prio > self.nodes[t as usize].prio {
-            let (l, r) = self.split(t, self.nodes[n as usize].key);
-            self.nodes[n as usize].left = l;
-            self.nodes[n as usize].right = r;
-            self.pull(n);
-            return n;
-        }
-        if self.nodes[n as usize].key.total_cmp(&self.nodes[t as usize].key).is_lt() {
-            let l = self.insert_at(self.nodes[t as usize].left, n);
-            self.nodes[t as usize].left = l;
-        } else {
-            let r = self.insert_at(self.nodes[t as usize].right, n);
-            self.nodes[t as usize].right = r;
-        }
-        self.pull(t);
-        t
+    fn block_of(&self, key: f64) -> usize {
+        let b = self.maxes.partition_point(|m| m.total_cmp(&key).is_lt());
+        b.min(self.blocks.len().saturating_sub(1))
     }
 
     pub fn insert(&mut self, key: f64) {
-        let prio = self.next_prio();
-        let node = Node {
-            key,
-            left: NIL,
-            right: NIL,
-            size: 1,
-            prio,
-        };
-        let id = match self.free.pop() {
-            Some(id) => {
-                self.nodes[id as usize] = node;
-                id
-            }
-            None => {
-                self.nodes.push(node);
-                (self.nodes.len() - 1) as u32
-            }
-        };
-        self.root = self.insert_at(self.root, id);
+        self.len += 1;
+        if self.blocks.is_empty() {
+            self.blocks.push(vec![key]);
+            self.maxes.push(key);
+            self.rebuild();
+            return;
+        }
+        let b = self.block_of(key);
+        let blk = &mut self.blocks[b];
+        let at = blk.partition_point(|x| x.total_cmp(&key).is_lt());
+        blk.insert(at, key);
+        if at + 1 == blk.len() {
+            self.maxes[b] = key;
+        }
+        if blk.len() > 2 * BLOCK {
+            let tail = blk.split_off(BLOCK);
+            self.maxes[b] = blk[BLOCK - 1];
+            self.maxes.insert(b + 1, tail[tail.len() - 1]);
+            self.blocks.insert(b + 1, tail);
+            self.rebuild();
+        } else {
+            self.fenwick_add(b, 1);
+        }
     }
 
     /// Remove one occurrence of `key` (compared with `total_cmp`); false if absent.
     pub fn remove(&mut self, key: f64) -> bool {
-        let (root, found) = self.remove_at(self.root, key);
-        self.root = root;
-        found
-    }
-
-    fn remove_at(&mut self, t: u32, key: f64) -> (u32, bool) {
-        if t == NIL {
-            return (NIL, false);
+        if self.blocks.is_empty() {
+            return false;
         }
-        let n = self.nodes[t as usize];
-        match key.total_cmp(&n.key) {
-            std::cmp::Ordering::Equal => {
-                self.free.push(t);
-                (self.merge(n.left, n.right), true)
-            }
-            std::cmp::Ordering::Less => {
-                let (l, f) = self.remove_at(n.left, key);
-                self.nodes[t as usize].left = l;
-                self.pull(t);
-                (t, f)
-            }
-            std::cmp::Ordering::Greater => {
-                let (r, f) = self.remove_at(n.right, key);
-                self.nodes[t as usize].right = r;
-                self.pull(t);
-                (t, f)
-            }
+        // Every key of the blocks before `b` is < key, and the first key >= key in
+        // block `b` is the only candidate.
+        let b = self.block_of(key);
+        let blk = &mut self.blocks[b];
+        let at = blk.partition_point(|x| x.total_cmp(&key).is_lt());
+        if at == blk.len() || blk[at].total_cmp(&key).is_ne() {
+            return false;
         }
+        blk.remove(at);
+        self.len -= 1;
+        if blk.is_empty() {
+            self.blocks.remove(b);
+            self.maxes.remove(b);
+            self.rebuild();
+        } else {
+            if at == blk.len() {
+                self.maxes[b] = blk[at - 1];
+            }
+            self.fenwick_add(b, -1);
+        }
+        true
     }
 
     /// The `rank`-th smallest (1-based); None when rank is 0 or exceeds the length.
     pub fn kth(&self, rank: usize) -> Option<f64> {
-        if rank == 0 || rank > self.len() {
+        if rank == 0 || rank > self.len {
             return None;
         }
-        let mut k = rank as u32;
-        let mut t = self.root;
-        loop {
-            let n = &self.nodes[t as usize];
-            let ls = self.size(n.left);
-            if k <= ls {
-                t = n.left;
-            } else if k == ls + 1 {
-                return Some(n.key);
-            } else {
-                k -= ls + 1;
-                t = n.right;
+        // Fenwick descent: the block holding the rank-th key and the offset in it.
+        let m = self.blocks.len();
+        let mut pos = 0;
+        let mut rem = rank;
+        let mut step = m.next_power_of_two();
+        while step > 0 {
+            let next = pos + step;
+            if next <= m && self.fenwick[next] < rem {
+                pos = next;
+                rem -= self.fenwick[next];
             }
+            step >>= 1;
         }
+        Some(self.blocks[pos][rem - 1])
     }
 
     /// How many stored keys are strictly smaller than `key`.
     pub fn count_less(&self, key: f64) -> usize {
-        let mut t = self.root;
-        let mut c = 0u32;
-        while t != NIL {
-            let n = &self.nodes[t as usize];
-            if n.key.total_cmp(&key).is_lt() {
-                c += self.size(n.left) + 1;
-                t = n.right;
-            } else {
-                t = n.left;
-            }
+        if self.blocks.is_empty() {
+            return 0;
         }
-        c as usize
+        let b = self.maxes.partition_point(|m| m.total_cmp(&key).is_lt());
+        if b == self.blocks.len() {
+            return self.len;
+        }
+        self.prefix(b) + self.blocks[b].partition_point(|x| x.total_cmp(&key).is_lt())
     }
 }
 
@@ -420,6 +358,42 @@ mod tests {
                 prop_assert_eq!(r.range(), want);
             }
         }
+    }
+
+    /// Enough keys to split blocks many times, with removals emptying some.
+    #[test]
+    fn order_stats_many_blocks() {
+        let mut t = OrderStats::new();
+        let mut v: Vec<f64> = Vec::new();
+        let mut x = 12345u64;
+        for i in 0..20_000 {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let key = ((x >> 40) % 3000) as f64;
+            if i % 3 == 2 && !v.is_empty() {
+                let k = v[(x as usize >> 3) % v.len()];
+                assert!(t.remove(k));
+                let p = v.iter().position(|&y| y == k).unwrap();
+                v.remove(p);
+            } else {
+                t.insert(key);
+                let p = v.partition_point(|&y| y < key);
+                v.insert(p, key);
+            }
+            if i % 97 == 0 {
+                assert_eq!(t.len(), v.len());
+                for r in [1, v.len() / 3 + 1, v.len() / 2 + 1, v.len()] {
+                    assert_eq!(t.kth(r), Some(v[r - 1]));
+                }
+                assert_eq!(t.count_less(key), v.partition_point(|&y| y < key));
+            }
+        }
+        // Remove everything: the structure empties cleanly.
+        for k in v.clone() {
+            assert!(t.remove(k));
+        }
+        assert!(t.is_empty() && t.kth(1).is_none() && !t.remove(1.0));
     }
 
     #[test]
