@@ -262,55 +262,88 @@ impl ScoreStore {
     }
 }
 
-/// min and max of the finite scores in a trailing window, O(1) amortised per step with
-/// two monotone deques (the step size of the quantile tracker and of PID).
+/// min and max of the finite scores in a trailing window (the step size of the
+/// quantile tracker and of PID), O(1) amortised per step with the van Herk /
+/// Gil–Werman block decomposition: the window is the suffix of the previous block of
+/// `window` steps (suffix extrema computed once when that block completes) plus the
+/// prefix of the current block (running extrema). Unlike monotone deques, it has no
+/// data-dependent loops. Infinite or NaN scores take part in no range (an infinite
+/// step size would turn the threshold into inf − inf = NaN).
 #[derive(Debug, Clone)]
 pub struct WindowRange {
     window: usize,
-    t: u64,
-    maxq: VecDeque<(u64, f64)>,
-    minq: VecDeque<(u64, f64)>,
+    /// Finite scores of the current block (non-finite ones as the neutral ±inf).
+    cur_hi: Vec<f64>,
+    cur_lo: Vec<f64>,
+    cur_max: f64,
+    cur_min: f64,
+    /// Suffix extrema of the previous, complete block (empty before the first).
+    suf_max: Vec<f64>,
+    suf_min: Vec<f64>,
 }
 
 impl WindowRange {
     pub fn new(window: usize) -> Self {
+        let w = window.max(1);
         Self {
-            window: window.max(1),
-            t: 0,
-            maxq: VecDeque::new(),
-            minq: VecDeque::new(),
+            window: w,
+            cur_hi: Vec::with_capacity(w),
+            cur_lo: Vec::with_capacity(w),
+            cur_max: f64::NEG_INFINITY,
+            cur_min: f64::INFINITY,
+            suf_max: Vec::new(),
+            suf_min: Vec::new(),
         }
     }
 
-    /// Add the score of the current step; infinite or NaN scores take part in no
-    /// range (an infinite step size would turn the threshold into inf − inf = NaN).
+    /// Add the score of the current step.
+    #[inline]
     pub fn push(&mut self, s: f64) {
-        let t = self.t;
-        self.t += 1;
-        let oldest = t + 1 - (self.window as u64).min(t + 1);
-        if s.is_finite() {
-            while self.maxq.back().is_some_and(|&(_, v)| v <= s) {
-                self.maxq.pop_back();
-            }
-            self.maxq.push_back((t, s));
-            while self.minq.back().is_some_and(|&(_, v)| v >= s) {
-                self.minq.pop_back();
-            }
-            self.minq.push_back((t, s));
+        if self.cur_hi.len() == self.window {
+            self.close_block();
         }
-        while self.maxq.front().is_some_and(|&(i, _)| i < oldest) {
-            self.maxq.pop_front();
+        let (hi, lo) = if s.is_finite() {
+            (s, s)
+        } else {
+            (f64::NEG_INFINITY, f64::INFINITY)
+        };
+        self.cur_hi.push(hi);
+        self.cur_lo.push(lo);
+        self.cur_max = self.cur_max.max(hi);
+        self.cur_min = self.cur_min.min(lo);
+    }
+
+    fn close_block(&mut self) {
+        let w = self.window;
+        self.suf_max.resize(w, f64::NEG_INFINITY);
+        self.suf_min.resize(w, f64::INFINITY);
+        let (mut hi, mut lo) = (f64::NEG_INFINITY, f64::INFINITY);
+        for i in (0..w).rev() {
+            hi = hi.max(self.cur_hi[i]);
+            lo = lo.min(self.cur_lo[i]);
+            self.suf_max[i] = hi;
+            self.suf_min[i] = lo;
         }
-        while self.minq.front().is_some_and(|&(i, _)| i < oldest) {
-            self.minq.pop_front();
-        }
+        self.cur_hi.clear();
+        self.cur_lo.clear();
+        self.cur_max = f64::NEG_INFINITY;
+        self.cur_min = f64::INFINITY;
     }
 
     /// max − min of the finite scores in the window (0 when there are none).
+    #[inline]
     pub fn range(&self) -> f64 {
-        match (self.maxq.front(), self.minq.front()) {
-            (Some(&(_, hi)), Some(&(_, lo))) => hi - lo,
-            _ => 0.0,
+        let k = self.cur_hi.len();
+        let (mut hi, mut lo) = (self.cur_max, self.cur_min);
+        // The last window − k steps of the previous block, if there is one.
+        if k < self.window && !self.suf_max.is_empty() {
+            hi = hi.max(self.suf_max[k]);
+            lo = lo.min(self.suf_min[k]);
+        }
+        if hi >= lo {
+            hi - lo
+        } else {
+            0.0
         }
     }
 }

@@ -178,3 +178,45 @@ fn test_stage_starts_from_the_validated_state() {
         }
     }
 }
+
+/// Throughput of parameter sets the bench (`cargo bench --bench calibrators`, defaults
+/// only) does not cover: the O(1) fixed-step tracker and window quantiles at
+/// W = 10^4. Timing, not a check: run with
+/// `cargo test --release -p cuqds-plugins throughput -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn throughput_of_variants() {
+    let n = 1_000_000;
+    let scores = stream(n, 11);
+    let ctx = BuildCtx {
+        path: "calibrator".into(),
+        alpha: 0.1,
+        seed: 0,
+        base_dir: std::path::Path::new("."),
+    };
+    for (name, params) in [
+        ("quantile_tracker", "{step: fixed, lr: 0.05}"),
+        ("quantile_tracker", "{step: decaying}"),
+        ("window_cp", "{window: 10000}"),
+        ("aci", "{window: 10000}"),
+        ("dtaci", "{window: 10000}"),
+    ] {
+        let spec = PluginSpec {
+            name: name.into(),
+            params: serde_yaml::from_str(params).unwrap(),
+        };
+        let mut best = f64::INFINITY;
+        for _ in 0..3 {
+            let mut c = CALIBRATORS.build(&spec, &ctx).unwrap();
+            let mut q = Vec::with_capacity(n);
+            c.run(&scores[..10_000], &mut q);
+            c.start_test();
+            q.clear();
+            let t0 = std::time::Instant::now();
+            c.run(&scores, &mut q);
+            best = best.min(t0.elapsed().as_secs_f64());
+            std::hint::black_box(&q);
+        }
+        println!("{name} {params}: {:.1} ns/step", best * 1e9 / n as f64);
+    }
+}
