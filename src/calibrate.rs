@@ -133,19 +133,21 @@ fn parse_split(path: &Path, loc: String, v: &str) -> Result<bool, CalibrateError
         "test" => Ok(false),
         other => Err(bad(
             path,
-            Some(loc),
-            format!("column `split`: expected `val` or `test`, found `{other}`"),
+            Some(format!("{loc}, column `split`")),
+            format!("expected `val` or `test`, found `{other}`"),
         )),
     }
 }
 
+/// `loc` is the line or row; the column is added to it.
 fn check_value(path: &Path, loc: String, col: &str, v: f64) -> Result<f64, CalibrateError> {
+    let at = || Some(format!("{loc}, column `{col}`"));
     match col {
-        "score" if v.is_nan() => Err(bad(path, Some(loc), "column `score`: NaN is not a score")),
+        "score" if v.is_nan() => Err(bad(path, at(), "NaN is not a score")),
         "sigma" if !(v.is_finite() && v > 0.0) => Err(bad(
             path,
-            Some(loc),
-            format!("column `sigma`: expected a finite number > 0, found {v}"),
+            at(),
+            format!("expected a finite number > 0, found {v}"),
         )),
         _ => Ok(v),
     }
@@ -665,7 +667,10 @@ mod tests {
         let e = parse_csv(p(), "score,sigma\n1,0\n")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("line 2") && e.contains("sigma"), "{e}");
+        assert!(
+            e.contains("line 2, column `sigma`: expected a finite number > 0, found 0"),
+            "{e}"
+        );
         let e = parse_csv(p(), "score,split\n1,train\n")
             .unwrap_err()
             .to_string();
