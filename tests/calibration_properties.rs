@@ -131,7 +131,7 @@ fn worst_partial_sum(misses: &[bool], alpha: f64) -> f64 {
 // ---------------------------------------------------------------------------------
 // Property 1: the quantile tracker with a fixed step.
 proptest! {
-    #![proptest_config(config(48))]
+    #![proptest_config(config(256))]
     #[test]
     fn p1_quantile_tracker_fixed_step_partial_sums_are_bounded(
         gen in gen_strategy(),
@@ -152,7 +152,7 @@ proptest! {
 // ---------------------------------------------------------------------------------
 // Property 2: ACI, all past scores or a trailing window.
 proptest! {
-    #![proptest_config(config(48))]
+    #![proptest_config(config(256))]
     #[test]
     fn p2_aci_partial_sums_are_bounded(
         gen in gen_strategy(),
@@ -362,7 +362,7 @@ fn run_stream(c: &mut dyn Calibrator, val: &[f64], test: &[f64]) -> Vec<f64> {
 }
 
 proptest! {
-    #![proptest_config(config(24))]
+    #![proptest_config(config(64))]
     #[test]
     fn p6_scale_equivariance(seed in any::<u64>(), k in -6i32..=6, other in 1.1f64..9.0) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
