@@ -208,10 +208,13 @@ fn p3_error(gen: &str, seed: u64) -> f64 {
 #[test]
 fn p3_p_control_long_run_error_within_0_01() {
     for gen in ["iid", "abrupt", "drift", "regimes", "just_above"] {
+        let mut worst = 0.0f64;
         for seed in 0..3 {
             let err = p3_error(gen, seed);
             assert!(err <= 0.01, "{gen} seed {seed}: |mean(e) - alpha| = {err}");
+            worst = worst.max(err);
         }
+        eprintln!("p_control after {P3_STEPS} steps, {gen}: worst |mean(e) - alpha| = {worst:.2e}");
     }
 }
 
