@@ -73,6 +73,8 @@ pub struct OutputConfig {
     pub dir: Option<String>,
     /// Write `steps.parquet` for every cell.
     pub steps: bool,
+    /// Draw `plots/` at the end of the run (needs `steps`).
+    pub plots: bool,
 }
 
 impl Default for OutputConfig {
@@ -80,6 +82,7 @@ impl Default for OutputConfig {
         Self {
             dir: None,
             steps: true,
+            plots: true,
         }
     }
 }

@@ -10,6 +10,7 @@ pub mod config;
 pub mod metrics;
 pub mod output;
 pub mod pipeline;
+pub mod plot;
 pub mod progress;
 pub mod report;
 pub mod rundir;

@@ -47,6 +47,9 @@ enum Command {
         #[arg(long, value_parser = parse_shard)]
         shard: Option<(usize, usize)>,
     },
+    /// Draw a run's plots (rolling coverage, q_t, half-width per calibrator) into
+    /// RUN_DIR/plots/ as SVG and PNG.
+    Plot { run_dir: PathBuf },
     /// Re-render a run's tables (tables.md, tables/*.csv, tables.tex) from its files.
     Tables { run_dir: PathBuf },
     /// Compare every metric of a run with a baseline file; exit 1 on regression.
@@ -234,6 +237,20 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             baseline,
             update,
         } => check(&run_dir, &baseline, update),
+        Command::Plot { run_dir } => {
+            let (exp, results) =
+                cuqds::rundir::load_run(&run_dir).map_err(|e| Failure(2, anyhow::anyhow!(e)))?;
+            let cps = results
+                .first()
+                .map(|r| r.info.change_points.clone())
+                .unwrap_or_default();
+            let files = cuqds::plot::plot_run(&run_dir, &exp, &cps)
+                .map_err(|e| Failure(1, anyhow::anyhow!(e)))?;
+            for f in files {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
         Command::Merge { dirs, out } => merge(&dirs, &out),
         Command::Validate { configs } => validate(&configs),
         Command::Plugins => {
@@ -417,6 +434,25 @@ fn run(
     let results = pipeline::run(&exp, &progress, &sink, jobs)?;
     let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
     println!("{md}");
+    if exp
+        .cells
+        .iter()
+        .all(|c| c.config.output.plots && c.config.output.steps)
+    {
+        let cps = results
+            .first()
+            .map(|r| r.info.change_points.clone())
+            .unwrap_or_default();
+        match cuqds::plot::plot_run(&dir, &exp, &cps) {
+            Ok(files) => progress.note(format!(
+                "{} plot file(s) in {}",
+                files.len(),
+                dir.join("plots").display()
+            )),
+            // Plots are a convenience: the results are complete without them.
+            Err(e) => eprintln!("warning: plots not drawn: {e}"),
+        }
+    }
     progress.note(format!("results in {}", dir.display()));
     Ok(())
 }

@@ -1,0 +1,360 @@
+//! Plots of a run (SPEC §8): per training group, one figure with one line per
+//! calibrator — rolling coverage with the 1 − alpha line, the threshold q_t, and the
+//! half-width q_t·sigma_t over the test stream — with known change points marked.
+//! Written as SVG always and as PNG when a TrueType font is available for the labels
+//! (`CUQDS_FONT`, else DejaVu Sans or Liberation Sans from the system font folders).
+use crate::config::{Cell, Experiment};
+use arrow::array::{Array, BooleanArray, Float64Array};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Per-step series of one cell.
+struct Series {
+    label: String,
+    rolling: Vec<(f64, f64)>,
+    q: Vec<(f64, f64)>,
+    width: Vec<(f64, f64)>,
+}
+
+/// `covered`, `q` and `half_width` of a steps file.
+type StepColumns = (Vec<Option<bool>>, Vec<Option<f64>>, Vec<Option<f64>>);
+
+fn read_steps(
+    path: &Path,
+) -> Result<StepColumns, String> {
+    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let (mut cov, mut q, mut w) = (Vec::new(), Vec::new(), Vec::new());
+    for batch in reader {
+        let batch = batch.map_err(|e| format!("{}: {e}", path.display()))?;
+        let f = |name: &str| {
+            batch
+                .column_by_name(name)
+                .and_then(|c| c.as_any().downcast_ref::<Float64Array>().cloned())
+                .ok_or_else(|| format!("{}: no float column `{name}`", path.display()))
+        };
+        let c = batch
+            .column_by_name("covered")
+            .and_then(|c| c.as_any().downcast_ref::<BooleanArray>().cloned())
+            .ok_or_else(|| format!("{}: no boolean column `covered`", path.display()))?;
+        let (qa, wa) = (f("q")?, f("half_width")?);
+        for i in 0..batch.num_rows() {
+            cov.push((!c.is_null(i)).then(|| c.value(i)));
+            q.push((!qa.is_null(i)).then(|| qa.value(i)));
+            w.push((!wa.is_null(i)).then(|| wa.value(i)));
+        }
+    }
+    Ok((cov, q, w))
+}
+
+/// Trailing-window coverage, plotted from the first full window on.
+fn rolling(cov: &[Option<bool>], window: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
+    let mut sum = 0usize;
+    for (t, c) in cov.iter().enumerate() {
+        sum += c.unwrap_or(false) as usize;
+        if t >= window {
+            sum -= cov[t - window].unwrap_or(false) as usize;
+        }
+        if t + 1 >= window {
+            out.push((t as f64, sum as f64 / window as f64));
+        }
+    }
+    out
+}
+
+/// At most `n` evenly spaced finite points (keeps SVGs small).
+fn thin(points: impl Iterator<Item = (f64, Option<f64>)>, len: usize, n: usize) -> Vec<(f64, f64)> {
+    let step = (len / n.max(1)).max(1);
+    points
+        .enumerate()
+        .filter(|(i, _)| i % step == 0)
+        .filter_map(|(_, (t, v))| v.filter(|x| x.is_finite()).map(|x| (t, x)))
+        .collect()
+}
+
+fn font() -> Option<&'static [u8]> {
+    let candidates = std::env::var_os("CUQDS_FONT")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain(
+            [
+                "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+                "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+                "/usr/share/fonts/TTF/DejaVuSans.ttf",
+            ]
+            .map(PathBuf::from),
+        );
+    for c in candidates {
+        if let Ok(bytes) = std::fs::read(&c) {
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                return Some(bytes);
+            }
+        }
+    }
+    None
+}
+
+/// Matplotlib's tab10 colours: distinct and readable on white (Palette99 has yellows).
+fn colour(i: usize) -> RGBAColor {
+    const TAB10: [(u8, u8, u8); 10] = [
+        (31, 119, 180),
+        (255, 127, 14),
+        (44, 160, 44),
+        (214, 39, 40),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (127, 127, 127),
+        (188, 189, 34),
+        (23, 190, 207),
+    ];
+    let (r, g, b) = TAB10[i % 10];
+    // Past ten series the colours repeat, fainter.
+    RGBColor(r, g, b).mix(if i < 10 { 1.0 } else { 0.55 })
+}
+
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+    len: usize,
+    target: Option<f64>,
+    change_points: &[usize],
+    legend: bool,
+) -> Result<(), String> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (_, pts) in series {
+        for &(_, y) in pts {
+            lo = lo.min(y);
+            hi = hi.max(y);
+        }
+    }
+    if let Some(t) = target {
+        lo = lo.min(t);
+        hi = hi.max(t);
+    }
+    if !lo.is_finite() || !hi.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-9);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 18))
+        .margin(8)
+        .margin_right(30)
+        .x_label_area_size(28)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0f64..len.max(1) as f64, (lo - pad)..(hi + pad))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("test step")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(err)?;
+    for &cp in change_points {
+        chart
+            .draw_series(LineSeries::new(
+                [(cp as f64, lo - pad), (cp as f64, hi + pad)],
+                BLACK.mix(0.4).stroke_width(1),
+            ))
+            .map_err(err)?;
+    }
+    if let Some(t) = target {
+        chart
+            .draw_series(LineSeries::new(
+                [(0.0, t), (len as f64, t)],
+                BLACK.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(format!("1 − alpha = {t}"))
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLACK.stroke_width(2)));
+    }
+    for (i, (label, pts)) in series.iter().enumerate() {
+        let colour = colour(i);
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), colour.stroke_width(1)))
+            .map_err(err)?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+    }
+    if legend {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK.mix(0.3))
+            .position(SeriesLabelPosition::LowerLeft)
+            .draw()
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+fn figure<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    series: &[Series],
+    len: usize,
+    alpha: f64,
+    cps: &[usize],
+) -> Result<(), String> {
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let root = root
+        .titled(title, ("sans-serif", 20))
+        .map_err(|e| e.to_string())?;
+    let parts = root.split_evenly((3, 1));
+    let pick = |f: fn(&Series) -> &Vec<(f64, f64)>| {
+        series
+            .iter()
+            .map(|s| (s.label.clone(), f(s).clone()))
+            .collect::<Vec<_>>()
+    };
+    // One legend (top panel); the colours are the same in all three.
+    panel(
+        &parts[0],
+        "rolling coverage",
+        &pick(|s| &s.rolling),
+        len,
+        Some(1.0 - alpha),
+        cps,
+        true,
+    )?;
+    panel(
+        &parts[1],
+        "threshold q_t (finite values)",
+        &pick(|s| &s.q),
+        len,
+        None,
+        cps,
+        false,
+    )?;
+    panel(
+        &parts[2],
+        "half-width q_t·sigma_t, m (finite values)",
+        &pick(|s| &s.width),
+        len,
+        None,
+        cps,
+        false,
+    )?;
+    root.present().map_err(|e| e.to_string())
+}
+
+/// Write `plots/group-<n>.svg` (and `.png`) for every training group of a run whose
+/// cells have steps; returns the files written.
+pub fn plot_run(
+    dir: &Path,
+    exp: &Experiment,
+    change_points: &[usize],
+) -> Result<Vec<PathBuf>, String> {
+    let font = font();
+    let mut written = Vec::new();
+    for (g, cells) in crate::pipeline::groups(&exp.cells).iter().enumerate() {
+        let mut series = Vec::new();
+        let mut len = 0;
+        for c in cells {
+            let path = dir.join("cells").join(&c.id).join("steps.parquet");
+            if !path.exists() {
+                continue;
+            }
+            let (cov, q, w) = read_steps(&path)?;
+            if cov.iter().all(Option::is_none) {
+                continue; // no estimator: nothing calibrated to plot
+            }
+            len = cov.len();
+            let window = (len / 40).clamp(20, 500);
+            series.push(Series {
+                label: label(c, &exp.axes),
+                rolling: thin(
+                    rolling(&cov, window).into_iter().map(|(t, v)| (t, Some(v))),
+                    len,
+                    2000,
+                ),
+                q: thin(q.iter().enumerate().map(|(t, v)| (t as f64, *v)), len, 2000),
+                width: thin(w.iter().enumerate().map(|(t, v)| (t as f64, *v)), len, 2000),
+            });
+        }
+        if series.is_empty() {
+            continue;
+        }
+        let c0 = &cells[0];
+        let others: Vec<String> = c0
+            .axes
+            .iter()
+            .filter(|(a, _)| a != "calibrator")
+            .map(|(a, v)| format!("{a}={v}"))
+            .collect();
+        let title = format!(
+            "{} — group {}{}",
+            exp.name,
+            g + 1,
+            if others.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", others.join(", "))
+            }
+        );
+        let alpha = c0.config.alpha;
+        let svg = dir.join("plots").join(format!("group-{:02}.svg", g + 1));
+        std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
+        figure(
+            SVGBackend::new(&svg, (1100, 1000)).into_drawing_area(),
+            &title,
+            &series,
+            len,
+            alpha,
+            change_points,
+        )?;
+        written.push(svg.clone());
+        if font.is_some() {
+            let png = svg.with_extension("png");
+            figure(
+                BitMapBackend::new(&png, (1100, 1000)).into_drawing_area(),
+                &title,
+                &series,
+                len,
+                alpha,
+                change_points,
+            )?;
+            written.push(png);
+        }
+    }
+    Ok(written)
+}
+
+/// A cell's legend label: its calibrator and any other axis values that differ within
+/// the group.
+fn label(c: &Cell, _axes: &[String]) -> String {
+    c.axes
+        .iter()
+        .find(|(a, _)| a == "calibrator")
+        .map(|(_, v)| v.clone())
+        .unwrap_or_else(|| c.config.calibrator.name.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rolling_coverage_and_thinning() {
+        let cov = [Some(true), Some(false), Some(true), Some(true)];
+        assert_eq!(rolling(&cov, 2), vec![(1.0, 0.5), (2.0, 0.5), (3.0, 1.0)]);
+        let pts = thin(
+            (0..10).map(|t| (t as f64, Some(if t == 4 { f64::INFINITY } else { 1.0 }))),
+            10,
+            5,
+        );
+        assert_eq!(
+            pts.iter().map(|p| p.0).collect::<Vec<_>>(),
+            vec![0.0, 2.0, 6.0, 8.0]
+        );
+    }
+}
