@@ -160,6 +160,7 @@ fn end_to_end_run_writes_consistent_outputs() {
         "summary.parquet",
         "tables.md",
         "timings.json",
+        "plots/group-01.svg",
     ] {
         assert!(out.join(f).exists(), "{f}");
     }
@@ -214,6 +215,12 @@ fn end_to_end_run_writes_consistent_outputs() {
             "cr {cr} vs covered column"
         );
     }
+    // `cuqds plot` redraws from the files alone.
+    std::fs::remove_dir_all(out.join("plots")).unwrap();
+    let o = cuqds(&["plot", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let svg = std::fs::read_to_string(out.join("plots/group-01.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("rolling coverage") && svg.contains("p_control"));
     // P-control reacts to the threefold jump; split CP's fixed threshold does not.
     let cr = |i: usize, k: &str| cells[i]["metrics"][k].as_f64().unwrap();
     assert!(
