@@ -14,6 +14,7 @@ pub mod plot;
 pub mod progress;
 pub mod report;
 pub mod rundir;
+pub mod slurm;
 pub mod tables;
 pub mod torch;
 

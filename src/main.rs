@@ -50,6 +50,27 @@ enum Command {
     /// Draw a run's plots (rolling coverage, q_t, half-width per calibrator) into
     /// RUN_DIR/plots/ as SVG and PNG.
     Plot { run_dir: PathBuf },
+    /// Write Slurm scripts: a job array over N shards and a dependent merge job.
+    Slurm {
+        config: PathBuf,
+        #[arg(long)]
+        shards: usize,
+        /// Run directory of the merged result (default: as `cuqds run` would use).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// CPUs per shard task.
+        #[arg(long, default_value_t = 2)]
+        cpus: usize,
+        #[arg(long, default_value = "8G")]
+        mem: String,
+        #[arg(long, default_value = "04:00:00")]
+        time: String,
+        #[arg(long)]
+        partition: Option<String>,
+        /// Extra `#SBATCH` lines, e.g. `--sbatch=--account=lab` (repeatable).
+        #[arg(long = "sbatch")]
+        extra: Vec<String>,
+    },
     /// Re-render a run's tables (tables.md, tables/*.csv, tables.tex) from its files.
     Tables { run_dir: PathBuf },
     /// Compare every metric of a run with a baseline file; exit 1 on regression.
@@ -252,6 +273,45 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Merge { dirs, out } => merge(&dirs, &out),
+        Command::Slurm {
+            config: cfg,
+            shards,
+            out,
+            cpus,
+            mem,
+            time,
+            partition,
+            extra,
+        } => {
+            let exp = config::load(&cfg)?;
+            if shards == 0 {
+                return Err(Failure(2, anyhow::anyhow!("--shards must be at least 1")));
+            }
+            let out = out.unwrap_or_else(|| exp.output_dir());
+            let binary = std::env::current_exe().map_err(|e| Failure(1, e.into()))?;
+            let o = cuqds::slurm::SlurmOptions {
+                config: cfg,
+                shards,
+                out: out.clone(),
+                binary,
+                cpus,
+                mem,
+                time,
+                partition,
+                extra,
+                job_name: format!("cuqds-{}", exp.name),
+            };
+            for (name, text) in cuqds::slurm::scripts(&o) {
+                let path = out.join("slurm").join(&name);
+                cuqds::output::write_text(&path, &text).map_err(RunError::from)?;
+                if name.ends_with(".sh") || name.ends_with(".sbatch") {
+                    use std::os::unix::fs::PermissionsExt;
+                    let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755));
+                }
+                println!("{}", path.display());
+            }
+            Ok(())
+        }
         Command::Validate { configs } => validate(&configs),
         Command::Plugins => {
             print!("{}", plugin_listing());

@@ -21,9 +21,7 @@ struct Series {
 /// `covered`, `q` and `half_width` of a steps file.
 type StepColumns = (Vec<Option<bool>>, Vec<Option<f64>>, Vec<Option<f64>>);
 
-fn read_steps(
-    path: &Path,
-) -> Result<StepColumns, String> {
+fn read_steps(path: &Path) -> Result<StepColumns, String> {
     let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.build())
