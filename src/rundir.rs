@@ -218,7 +218,19 @@ fn axes_json(c: &Cell) -> serde_json::Map<String, serde_json::Value> {
 /// The run's tables in Markdown.
 pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
     let mut out = format!("# {}\n\n", exp.name);
-    if let Some(info) = results.first().map(|r| &r.info) {
+    // Every distinct dataset of the run (a matrix may hold several, e.g. the five
+    // ETH/UCY held-out scenes), each once, with the cells that used it.
+    let mut seen: Vec<(&cuqds_contract::DatasetInfo, Vec<&str>)> = Vec::new();
+    for r in results {
+        match seen.iter_mut().find(|(i, _)| **i == *r.info) {
+            Some((_, cells)) => cells.push(&r.cell.id),
+            None => seen.push((&r.info, vec![&r.cell.id])),
+        }
+    }
+    for (info, cells) in &seen {
+        if seen.len() > 1 {
+            out.push_str(&format!("Cells {}:\n", cells.join(", ")));
+        }
         out.push_str(&format!("Data: {}\n\n", info.protocol));
         if !info.change_points.is_empty() {
             out.push_str(&format!(
@@ -226,8 +238,13 @@ pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
                 info.change_points
             ));
         }
-        for (why, n) in &info.skipped {
-            out.push_str(&format!("Skipped while loading: {n} × {why}\n\n"));
+        if !info.skipped.is_empty() {
+            let list: Vec<String> = info
+                .skipped
+                .iter()
+                .map(|(why, n)| format!("{n} × {why}"))
+                .collect();
+            out.push_str(&format!("Skipped while loading: {}\n\n", list.join("; ")));
         }
     }
     let rows: Vec<(Vec<String>, &Metrics)> = results
