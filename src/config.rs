@@ -15,7 +15,8 @@ use serde_yaml::{Mapping, Value};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-/// Training settings (SPEC §3 step 1). Analytic base models ignore them.
+/// Training settings (SPEC §3 step 1; `crate::train`). Analytic base models ignore
+/// them. Every field enters the checkpoint cache key except `cache`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -23,13 +24,34 @@ pub struct TrainConfig {
     pub w1: f64,
     /// Weight of the estimator's loss L2 (0 trains the base model alone).
     pub w2: f64,
+    /// Training epochs (the maximum when early stopping is on).
     pub epochs: usize,
     pub batch_size: usize,
+    /// Initial learning rate.
     pub lr: f64,
+    /// `adam` or `adamw` (decoupled weight decay).
+    pub optimizer: String,
+    /// Weight decay (L2 penalty for `adam`, decoupled for `adamw`).
+    pub weight_decay: f64,
+    /// Learning-rate schedule per epoch: `constant`, `cosine` (from `lr` down to
+    /// `lr_min` at the last epoch) or `step` (× `gamma` every `step_epochs`).
+    pub schedule: String,
+    pub lr_min: f64,
+    pub step_epochs: usize,
+    pub gamma: f64,
+    /// Clip the global gradient norm (over model and estimator) to this; 0 = off.
+    pub grad_clip: f64,
+    /// Early stopping: stop after this many epochs without a validation-loss
+    /// improvement of more than `min_delta`, and restore the best weights; 0 = off.
+    pub patience: usize,
+    pub min_delta: f64,
     /// `auto` (CUDA when libtorch sees a GPU), `cpu` or `cuda`.
     pub device: String,
-    /// libtorch intra-op threads (0 = one per core).
+    /// libtorch intra-op threads (0 = libtorch's default, one per core).
     pub threads: usize,
+    /// Reuse a cached checkpoint of the same training (see `crate::train`); `false`
+    /// always trains (as `cuqds run --retrain`). Not part of the cache key.
+    pub cache: bool,
 }
 
 impl Default for TrainConfig {
@@ -40,9 +62,81 @@ impl Default for TrainConfig {
             epochs: 10,
             batch_size: 256,
             lr: 1e-3,
+            optimizer: "adamw".into(),
+            weight_decay: 1e-4,
+            schedule: "cosine".into(),
+            lr_min: 1e-5,
+            step_epochs: 5,
+            gamma: 0.5,
+            grad_clip: 5.0,
+            patience: 0,
+            min_delta: 0.0,
             device: "auto".into(),
             threads: 0,
+            cache: true,
         }
+    }
+}
+
+impl TrainConfig {
+    /// Range checks, every problem under `train.<key>`.
+    pub fn check(&self, problems: &mut Problems) {
+        let mut num = |key: &str, v: f64, ok: bool, what: &str| {
+            if !ok {
+                problems.push(format!("train.{key}"), format!("expected {what}, found {v}"));
+            }
+        };
+        num("w1", self.w1, self.w1.is_finite() && self.w1 >= 0.0, "a finite number >= 0");
+        num("w2", self.w2, self.w2.is_finite() && self.w2 >= 0.0, "a finite number >= 0");
+        num("lr", self.lr, self.lr.is_finite() && self.lr > 0.0, "a finite number > 0");
+        num(
+            "weight_decay",
+            self.weight_decay,
+            self.weight_decay.is_finite() && self.weight_decay >= 0.0,
+            "a finite number >= 0",
+        );
+        num(
+            "lr_min",
+            self.lr_min,
+            self.lr_min.is_finite() && self.lr_min >= 0.0 && self.lr_min <= self.lr,
+            "a finite number in [0, lr]",
+        );
+        num("gamma", self.gamma, self.gamma > 0.0 && self.gamma <= 1.0, "a number in (0, 1]");
+        num(
+            "grad_clip",
+            self.grad_clip,
+            self.grad_clip.is_finite() && self.grad_clip >= 0.0,
+            "a finite number >= 0 (0 = off)",
+        );
+        num(
+            "min_delta",
+            self.min_delta,
+            self.min_delta.is_finite() && self.min_delta >= 0.0,
+            "a finite number >= 0",
+        );
+        if self.w1 == 0.0 && self.w2 == 0.0 {
+            problems.push("train.w1", "w1 and w2 are both 0: nothing would be trained");
+        }
+        if self.epochs == 0 {
+            problems.push("train.epochs", "expected an integer >= 1, found 0");
+        }
+        if self.batch_size == 0 {
+            problems.push("train.batch_size", "expected an integer >= 1, found 0");
+        }
+        if self.step_epochs == 0 {
+            problems.push("train.step_epochs", "expected an integer >= 1, found 0");
+        }
+        let one_of = |problems: &mut Problems, key: &str, v: &str, allowed: &[&str]| {
+            if !allowed.contains(&v) {
+                problems.push(
+                    format!("train.{key}"),
+                    format!("expected one of {}, found {v}", allowed.join(", ")),
+                );
+            }
+        };
+        one_of(problems, "device", &self.device, &["auto", "cpu", "cuda"]);
+        one_of(problems, "optimizer", &self.optimizer, &["adam", "adamw"]);
+        one_of(problems, "schedule", &self.schedule, &["constant", "cosine", "step"]);
     }
 }
 
@@ -620,33 +714,7 @@ fn check_cell(doc: &Mapping, base_dir: &Path) -> Result<CellConfig, Problems> {
         &mut problems,
     );
 
-    if train.w1 < 0.0 || !train.w1.is_finite() {
-        problems.push(
-            "train.w1",
-            format!("expected a finite number >= 0, found {}", train.w1),
-        );
-    }
-    if train.w2 < 0.0 || !train.w2.is_finite() {
-        problems.push(
-            "train.w2",
-            format!("expected a finite number >= 0, found {}", train.w2),
-        );
-    }
-    if train.batch_size == 0 {
-        problems.push("train.batch_size", "expected an integer >= 1, found 0");
-    }
-    if !(train.lr > 0.0 && train.lr.is_finite()) {
-        problems.push(
-            "train.lr",
-            format!("expected a finite number > 0, found {}", train.lr),
-        );
-    }
-    if !["auto", "cpu", "cuda"].contains(&train.device.as_str()) {
-        problems.push(
-            "train.device",
-            format!("expected one of auto, cpu, cuda, found {}", train.device),
-        );
-    }
+    train.check(&mut problems);
     if metrics.ks.is_empty() || metrics.ks.contains(&0) {
         problems.push("metrics.ks", "expected a non-empty list of integers >= 1");
     }

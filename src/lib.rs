@@ -2,7 +2,8 @@
 //!
 //! Composes the plugins of `cuqds-plugins` through the contract of `cuqds-contract`:
 //! [`config`] reads and checks experiment files (SPEC §9), [`pipeline`] runs the
-//! training, validation and online test stages (SPEC §3), [`metrics`] computes SPEC §7,
+//! training, validation and online test stages (SPEC §3), [`train`] trains neural base
+//! models with the joint loss, [`metrics`] computes SPEC §7,
 //! and [`rundir`] / [`output`] / [`tables`] write SPEC §8's outputs.
 pub mod config;
 pub mod metrics;
@@ -12,6 +13,7 @@ pub mod progress;
 pub mod rundir;
 pub mod tables;
 pub mod torch;
+pub mod train;
 
 pub use cuqds_contract as contract;
 pub use cuqds_plugins as plugins;

@@ -30,6 +30,10 @@ enum Command {
         /// Output directory (default: `output.dir` of the config, else results/<name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Train every model even when a cached checkpoint of the same training exists
+        /// (checkpoints are cached in `<out>/../.cache/`, e.g. `results/.cache/`).
+        #[arg(long)]
+        retrain: bool,
     },
     /// Check experiment files and report every problem, without running anything.
     Validate {
@@ -71,7 +75,11 @@ fn main() -> ExitCode {
 fn dispatch(cli: Cli) -> Result<(), Failure> {
     let progress = Progress { quiet: cli.quiet };
     match cli.command {
-        Command::Run { config, out } => run(&config, out, progress),
+        Command::Run {
+            config,
+            out,
+            retrain,
+        } => run(&config, out, retrain, progress),
         Command::Validate { configs } => validate(&configs),
         Command::Plugins => {
             print!("{}", plugin_listing());
@@ -89,7 +97,12 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
     }
 }
 
-fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Result<(), Failure> {
+fn run(
+    path: &std::path::Path,
+    out: Option<PathBuf>,
+    retrain: bool,
+    progress: Progress,
+) -> Result<(), Failure> {
     let exp = config::load(path)?;
     let dir = out.unwrap_or_else(|| exp.output_dir());
     progress.note(format!(
@@ -100,7 +113,14 @@ fn run(path: &std::path::Path, out: Option<PathBuf>, progress: Progress) -> Resu
     ));
     let mut sink = RunDir::new(dir.clone(), &exp);
     sink.write_config(&exp).map_err(RunError::from)?;
-    let results = pipeline::run(&exp, &progress, &mut sink)?;
+    let opts = pipeline::RunOptions {
+        cache: cuqds::train::CacheOptions {
+            dir: Some(cuqds::train::default_cache_dir(&dir)),
+            retrain,
+        },
+        run_dir: Some(dir.clone()),
+    };
+    let results = pipeline::run_with(&exp, &progress, &mut sink, &opts)?;
     let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
     println!("{md}");
     progress.note(format!("results in {}", dir.display()));

@@ -26,6 +26,8 @@ pub enum RunError {
     Plugin(#[from] PluginError),
     #[error("{0}")]
     Output(#[from] crate::output::OutputError),
+    #[error("training: {0}")]
+    Train(#[from] crate::train::TrainError),
 }
 
 impl RunError {
@@ -34,6 +36,8 @@ impl RunError {
         match self {
             RunError::Config(_) => 2,
             RunError::Plugin(e) if e.is_bad_input() => 2,
+            RunError::Train(crate::train::TrainError::Plugin(e)) if e.is_bad_input() => 2,
+            RunError::Train(crate::train::TrainError::NoCuda) => 2,
             _ => 1,
         }
     }
@@ -205,11 +209,31 @@ fn scores(score: &dyn cuqds_contract::Score, s: &Stream, sigma: &Sigmas) -> Vec<
         .collect()
 }
 
-/// Run every cell of an experiment, handing each finished cell to `sink`.
+/// How the training stage treats checkpoints and where it writes its logs.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Checkpoint cache (none by default: library callers and tests opt in).
+    pub cache: crate::train::CacheOptions,
+    /// The run directory: per-training logs go to `<run_dir>/training/<first cell>/`.
+    pub run_dir: Option<std::path::PathBuf>,
+}
+
+/// Run every cell of an experiment, handing each finished cell to `sink` (no
+/// checkpoint cache, no training logs; see [`run_with`]).
 pub fn run(
     exp: &Experiment,
     progress: &Progress,
     sink: &mut dyn CellSink,
+) -> Result<Vec<CellResult>, RunError> {
+    run_with(exp, progress, sink, &RunOptions::default())
+}
+
+/// [`run`] with checkpoint-cache and log options.
+pub fn run_with(
+    exp: &Experiment,
+    progress: &Progress,
+    sink: &mut dyn CellSink,
+    opts: &RunOptions,
 ) -> Result<Vec<CellResult>, RunError> {
     let base = exp.base_dir.as_path();
     // Groups in order of first appearance.
@@ -222,7 +246,7 @@ pub fn run(
         }
         groups.entry(key).or_default().push(c);
     }
-    let mut data_cache: HashMap<String, Arc<Splits>> = HashMap::new();
+    let mut data_cache: HashMap<String, (Arc<Splits>, String)> = HashMap::new();
     let mut results = Vec::new();
     let cells_bar = progress.bar(exp.cells.len() as u64, "cells");
     for (gi, key) in order.iter().enumerate() {
@@ -231,8 +255,8 @@ pub fn run(
         let tag = format!("[group {}/{}]", gi + 1, order.len());
 
         let data_key = serde_json::json!({"seed": cfg.seed, "dataset": cfg.dataset}).to_string();
-        let splits = match data_cache.get(&data_key) {
-            Some(s) => s.clone(),
+        let (splits, described) = match data_cache.get(&data_key) {
+            Some((s, d)) => (s.clone(), d.clone()),
             None => {
                 let sp = progress.spinner(format!("{tag} loading dataset {}", cfg.dataset.name));
                 let ds = build(&DATASETS, &cfg.dataset, "dataset", cfg, base)?;
@@ -255,17 +279,52 @@ pub fn run(
                     })?;
                 }
                 sp.finish();
-                data_cache.insert(data_key, s.clone());
-                s
+                let d = ds.describe();
+                data_cache.insert(data_key, (s.clone(), d.clone()));
+                (s, d)
             }
         };
 
+        // Training stage (SPEC §3 step 1): gradient-trained models go through the
+        // trainer (joint loss with the estimator's hook, checkpoint cache); others fit.
         let mut model = build(&MODELS, &cfg.model, "model", cfg, base)?;
-        let sp = progress.spinner(format!("{tag} training {}", cfg.model.name));
-        model.fit(&splits.train, &splits.val)?;
         let mut est = build(&ESTIMATORS, &cfg.estimator, "estimator", cfg, base)?;
+        if let Some(tm) = model.trainable() {
+            progress.note(format!("{tag} training {}", cfg.model.name));
+            let trainer = crate::train::Trainer {
+                cfg: &cfg.train,
+                seed: cfg.seed,
+                dataset: &described,
+                model_spec: &cfg.model,
+                estimator_spec: &cfg.estimator,
+                cache: &opts.cache,
+                progress,
+                tag: &tag,
+            };
+            let report = trainer.run(tm, est.joint(), &splits.train, &splits.val)?;
+            if !report.cached {
+                progress.note(format!(
+                    "{tag} trained {} ({} parameters) in {:.1}s, {:.0} samples/s",
+                    cfg.model.name,
+                    report.model_parameters,
+                    report.seconds,
+                    report.samples_per_second
+                ));
+            }
+            if let Some(dir) = &opts.run_dir {
+                let ids: Vec<String> = cells.iter().map(|c| c.id.clone()).collect();
+                crate::train::write_run_log(
+                    &dir.join("training").join(&cells[0].id),
+                    &report,
+                    &ids,
+                )?;
+            }
+        } else {
+            let sp = progress.spinner(format!("{tag} fitting {}", cfg.model.name));
+            model.fit(&splits.train, &splits.val)?;
+            sp.finish();
+        }
         est.fit(&splits.train, model.as_ref())?;
-        sp.finish();
 
         let sp = progress.spinner(format!("{tag} inference on validation and test streams"));
         let mname = format!("model {}", cfg.model.name);

@@ -1,6 +1,10 @@
 //! Base models (SPEC §1): f(x) → K modes with probabilities.
 use cuqds_contract::BaseModel;
 
+/// Layers and normalisation shared by the trained models (not a plugin).
+pub mod nets;
+
 cuqds_contract::registry!(pub static MODELS: "model", dyn BaseModel = [
     constant_velocity,
+    mlp,
 ]);

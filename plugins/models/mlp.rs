@@ -1,0 +1,123 @@
+//! `mlp`: an MLP encoder with K regression heads and a mode classifier.
+//!
+//! A compact re-implementation of the "MLP over the flattened history" family of
+//! trajectory predictors (as used for multimodal baselines on Argoverse), **not** any
+//! published network. Architecture:
+//!
+//! ```text
+//! history [B, L, 2] − last point, ÷ hist_scale → flatten [B, 2L]
+//!   → Linear(2L, h) → ReLU → … (one per entry of `hidden`)          encoding [B, h]
+//!   → K regression heads Linear(h, J·2) each (one [K·J·2, h] matrix) → × future_scale
+//!     + last point                                                    modes [B, K, J, 2]
+//!   → mode classifier Linear(h, K)                                    logits [B, K]
+//! ```
+//!
+//! Trained by the harness' trainer with the winner-takes-all loss L1 (SPEC §3). At the
+//! defaults (`hidden: [128, 128]`, K = 6) and L = 20, J = 30 it has **68,974**
+//! parameters (5,248 + 16,512 + 46,440 + 774).
+use super::nets::{self, Heads, Norm};
+use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
+use cuqds_contract::{
+    defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D,
+};
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module};
+
+pub const PLUGIN: Plugin<dyn BaseModel> = Plugin {
+    summary: "MLP encoder of the flattened history, K regression heads and a mode classifier (trained)",
+    defaults: defaults::<Params>,
+    build: |raw, ctx| {
+        let p: Params = ctx.params(raw)?;
+        let mut c = ctx.checker();
+        c.at_least("modes", p.modes, 1);
+        c.require("hidden", !p.hidden.is_empty(), "a non-empty list of layer widths", format!("{:?}", p.hidden));
+        for (i, &w) in p.hidden.iter().enumerate() {
+            c.at_least(&format!("hidden[{i}]"), w, 1);
+        }
+        c.finish()?;
+        Ok(Box::new(Mlp::new(p, derive_seed(ctx.seed, "model"))))
+    },
+};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// K, the number of modes.
+    pub modes: usize,
+    /// Widths of the hidden layers of the encoder.
+    pub hidden: Vec<usize>,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self { modes: 6, hidden: vec![128, 128] }
+    }
+}
+
+struct Net {
+    norm: Norm,
+    encoder: nn::Sequential,
+    heads: Heads,
+    obs_len: usize,
+}
+
+pub struct Mlp {
+    p: Params,
+    seed: u64,
+    vs: nn::VarStore,
+    net: Option<Net>,
+}
+
+impl Mlp {
+    pub fn new(p: Params, seed: u64) -> Self {
+        Self { p, seed, vs: nn::VarStore::new(tch::Device::Cpu), net: None }
+    }
+}
+
+impl TrainableModel for Mlp {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
+        if self.net.is_none() {
+            let root = self.vs.root();
+            let (l, j) = (train.obs_len, train.pred_len);
+            let mut dims = vec![(l * D) as i64];
+            dims.extend(self.p.hidden.iter().map(|&w| w as i64));
+            let h = *dims.last().unwrap_or(&1);
+            let net = nets::seeded(self.seed, || Net {
+                norm: Norm::new(&root / "norm"),
+                encoder: nets::mlp(&root / "encoder", &dims),
+                heads: Heads::new(&root / "heads", h, self.p.modes, j),
+                obs_len: l,
+            });
+            self.net = Some(net);
+        }
+        self.net.as_ref().map(|n| n.norm.fit(train)).transpose()?;
+        Ok(())
+    }
+    fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
+        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("mlp"))?;
+        nets::check_pred_len(batch, net.heads.j, "mlp")?;
+        let (rel, last) = net.norm.input(batch);
+        let b = rel.size()[0];
+        let enc = net.encoder.forward(&rel.view([b, (net.obs_len * D) as i64]));
+        let (modes, logits) = net.heads.apply(&enc);
+        Ok(Forward { modes: net.norm.output(&modes, &last), logits, encoding: Some(enc) })
+    }
+}
+
+impl BaseModel for Mlp {
+    fn modes(&self) -> usize {
+        self.p.modes
+    }
+    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
+        self.predict_batched(data, 4096)
+    }
+    fn trainable(&mut self) -> Option<&mut dyn TrainableModel> {
+        Some(self)
+    }
+}

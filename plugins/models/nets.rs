@@ -1,0 +1,144 @@
+//! Building blocks shared by the gradient-trained base models (not a plugin).
+//!
+//! Every model works on histories translated so that the last observed point is the
+//! origin (whatever the dataset's frame) and divided by a scale measured on the
+//! training split, and predicts futures in units of a second scale; both scales are
+//! `*_no_train` variables of the model's var store, so checkpoints restore them.
+use cuqds_contract::train::{with_seed, Batch};
+
+use cuqds_contract::{PluginResult, Trajectories, D};
+use tch::{nn, Kind, Tensor};
+
+/// Normalisation constants (root-mean-square coordinate of histories relative to the
+/// last observed point, and of futures relative to it), measured by [`Norm::fit`].
+#[derive(Debug)]
+pub struct Norm {
+    pub hist: Tensor,
+    pub fut: Tensor,
+}
+
+impl Norm {
+    pub fn new(p: nn::Path) -> Self {
+        Self {
+            hist: p.ones_no_train("hist_scale", &[1]),
+            fut: p.ones_no_train("future_scale", &[1]),
+        }
+    }
+
+    /// Measure both scales on the training split (f64, then stored as f32).
+    pub fn fit(&self, train: &Trajectories) -> PluginResult<()> {
+        let (l, j) = (train.obs_len, train.pred_len);
+        let (mut sh, mut nh, mut sf, mut nf) = (0.0f64, 0usize, 0.0f64, 0usize);
+        for i in 0..train.len() {
+            let h = train.history_of(i);
+            let last = [h[(l - 1) * D], h[(l - 1) * D + 1]];
+            for t in 0..l {
+                for c in 0..D {
+                    sh += (h[t * D + c] - last[c]).powi(2);
+                }
+            }
+            nh += l * D;
+            let f = train.future_of(i);
+            for t in 0..j {
+                for c in 0..D {
+                    sf += (f[t * D + c] - last[c]).powi(2);
+                }
+            }
+            nf += j * D;
+        }
+        // A floor keeps degenerate data (agents standing still) finite.
+        let rms = |s: f64, n: usize| ((s / n.max(1) as f64).sqrt()).max(1e-3);
+        tch::no_grad(|| {
+            let _ = self.hist.shallow_clone().fill_(rms(sh, nh));
+            let _ = self.fut.shallow_clone().fill_(rms(sf, nf));
+        });
+        Ok(())
+    }
+
+    /// `[B, L, 2]` history relative to its last point, scaled; and `[B, 1, 2]` the
+    /// last point (added back to the predicted futures).
+    pub fn input(&self, batch: &Batch) -> (Tensor, Tensor) {
+        let last = batch.history.select(1, -1).unsqueeze(1);
+        ((&batch.history - &last) / &self.hist, last)
+    }
+
+    /// `[B, K, J, 2]` predicted futures in metres from scaled offsets.
+    pub fn output(&self, scaled: &Tensor, last: &Tensor) -> Tensor {
+        scaled * &self.fut + last.unsqueeze(1)
+    }
+}
+
+/// A stack of `Linear → ReLU` layers (`dims[0]` → … → `dims[n]`, ReLU after each).
+pub fn mlp(p: nn::Path, dims: &[i64]) -> nn::Sequential {
+    let mut s = nn::seq();
+    for (i, w) in dims.windows(2).enumerate() {
+        s = s
+            .add(nn::linear(&p / format!("fc{i}"), w[0], w[1], Default::default()))
+            .add_fn(|x| x.relu());
+    }
+    s
+}
+
+/// K regression heads (one linear map per mode, stored as one `[K·J·2, H]` matrix)
+/// and a mode classifier.
+#[derive(Debug)]
+pub struct Heads {
+    pub modes: nn::Linear,
+    pub logits: nn::Linear,
+    pub k: i64,
+    pub j: i64,
+}
+
+impl Heads {
+    pub fn new(p: nn::Path, hidden: i64, k: usize, j: usize) -> Self {
+        let (k, j) = (k as i64, j as i64);
+        Self {
+            modes: nn::linear(&p / "modes", hidden, k * j * D as i64, Default::default()),
+            logits: nn::linear(&p / "logits", hidden, k, Default::default()),
+            k,
+            j,
+        }
+    }
+    /// `([B, K, J, 2]` scaled offsets, `[B, K]` logits) from `[B, H]` encodings.
+    pub fn apply(&self, h: &Tensor) -> (Tensor, Tensor) {
+        use tch::nn::Module;
+        let b = h.size()[0];
+        (
+            self.modes.forward(h).view([b, self.k, self.j, D as i64]),
+            self.logits.forward(h),
+        )
+    }
+}
+
+/// Build layers into `vs` with a seeded generator (random initialisation is a
+/// function of `seed` alone).
+pub fn seeded<T>(seed: u64, f: impl FnOnce() -> T) -> T {
+    with_seed(seed, f)
+}
+
+/// "not prepared" error for a model whose layers do not exist yet.
+pub fn unprepared(model: &str) -> cuqds_contract::PluginError {
+    cuqds_contract::PluginError::runtime(format!(
+        "model {model} has no weights yet: it must be trained (or loaded) before it predicts"
+    ))
+}
+
+/// Check that a batch has the J the model was built for.
+pub fn check_pred_len(batch: &Batch, j: i64, model: &str) -> PluginResult<()> {
+    if batch.pred_len as i64 != j {
+        return Err(cuqds_contract::PluginError::runtime(format!(
+            "model {model} was built for {j} future steps, the data have {}",
+            batch.pred_len
+        )));
+    }
+    Ok(())
+}
+
+/// `[B, L, 4]`: scaled positions relative to the last point and scaled velocities
+/// (the first step's velocity is zero), a per-step input for sequence encoders.
+pub fn step_features(rel: &Tensor) -> Tensor {
+    let l = rel.size()[1];
+    let vel = rel.narrow(1, 1, l - 1) - rel.narrow(1, 0, l - 1);
+    let first = Tensor::zeros_like(&rel.narrow(1, 0, 1));
+    Tensor::cat(&[rel.shallow_clone(), Tensor::cat(&[first, vel], 1)], 2).to_kind(Kind::Float)
+}
