@@ -66,19 +66,32 @@ pub struct CacheOptions {
     pub retrain: bool,
 }
 
-/// One row of the per-epoch log.
+/// One row of the per-epoch log (JSON writes NaN as `null`; it reads back as NaN).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpochLog {
     pub epoch: usize,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub lr: f64,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub train_loss: f64,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub train_l1: f64,
     /// NaN when no L2 is trained.
+    #[serde(deserialize_with = "nan_or_f64")]
     pub train_l2: f64,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub val_loss: f64,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub val_l1: f64,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub val_l2: f64,
+    #[serde(deserialize_with = "nan_or_f64")]
     pub seconds: f64,
+}
+
+fn nan_or_f64<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// What a training (or a cache hit) produced.

@@ -1,0 +1,395 @@
+//! Training: determinism, checkpoint cache, the joint-loss gradient, user models.
+//!
+//! Everything runs at one libtorch thread on small synthetic data (1–2 epochs).
+use cuqds::config::{self, TrainConfig};
+use cuqds::pipeline::{self, CellResult, CellSink, RunError, RunOptions, StepColumns};
+use cuqds::progress::Progress;
+use cuqds::train::{CacheOptions, Trainer};
+use cuqds_contract::train::{Batch, Forward, JointLoss};
+use cuqds_contract::{BaseModel, BuildCtx, PluginResult, PluginSpec, Splits};
+use cuqds_plugins::{DATASETS, MODELS};
+use std::collections::HashMap;
+use std::path::Path;
+use tch::{nn, Kind, Tensor};
+
+const QUIET: Progress = Progress { quiet: true };
+
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
+fn ctx(path: &str, seed: u64) -> BuildCtx<'static> {
+    BuildCtx {
+        path: path.into(),
+        alpha: 0.1,
+        seed,
+        base_dir: Path::new("."),
+    }
+}
+
+fn small_data(seed: u64) -> Splits {
+    let spec: PluginSpec = serde_yaml::from_str(
+        "{name: synthetic, params: {train: 300, val: 100, test: 100, obs_len: 8, pred_len: 12}}",
+    )
+    .unwrap();
+    DATASETS
+        .build(&spec, &ctx("dataset", seed))
+        .unwrap()
+        .load()
+        .unwrap()
+}
+
+fn model(yaml: &str, seed: u64) -> Box<dyn BaseModel> {
+    let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
+    MODELS.build(&spec, &ctx("model", seed)).unwrap()
+}
+
+fn quick_cfg() -> TrainConfig {
+    TrainConfig {
+        epochs: 2,
+        batch_size: 64,
+        lr: 1e-3,
+        device: "cpu".into(),
+        threads: 1,
+        ..Default::default()
+    }
+}
+
+fn weights(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
+    let mut v: Vec<(String, Vec<f32>)> = vs
+        .variables()
+        .into_iter()
+        .map(|(k, t)| (k, Vec::<f32>::try_from(t.detach().flatten(0, -1)).unwrap()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn train_once(
+    yaml: &str,
+    seed: u64,
+    cfg: &TrainConfig,
+    data: &Splits,
+    joint: Option<&mut dyn JointLoss>,
+) -> (Box<dyn BaseModel>, cuqds::train::TrainReport) {
+    let mut m = model(yaml, seed);
+    let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
+    let est = PluginSpec::named("toy");
+    let cache = CacheOptions::default();
+    let trainer = Trainer {
+        cfg,
+        seed,
+        dataset: "small",
+        model_spec: &spec,
+        estimator_spec: &est,
+        cache: &cache,
+        progress: &QUIET,
+        tag: "test",
+    };
+    let report = trainer
+        .run(m.trainable().expect("trainable"), joint, &data.train, &data.val)
+        .unwrap();
+    (m, report)
+}
+
+const TRAINED_MODELS: &[&str] = &["{name: mlp, params: {hidden: [32]}}"];
+
+#[test]
+fn same_seed_gives_identical_weights_and_losses() {
+    one_thread();
+    let data = small_data(1);
+    let cfg = quick_cfg();
+    for yaml in TRAINED_MODELS {
+        let (mut a, ra) = train_once(yaml, 5, &cfg, &data, None);
+        let (mut b, rb) = train_once(yaml, 5, &cfg, &data, None);
+        let (mut c, _) = train_once(yaml, 6, &cfg, &data, None);
+        let wa = weights(a.trainable().unwrap().var_store());
+        assert_eq!(wa, weights(b.trainable().unwrap().var_store()), "{yaml}");
+        assert_ne!(wa, weights(c.trainable().unwrap().var_store()), "{yaml}: seed ignored");
+        let losses = |r: &cuqds::train::TrainReport| {
+            r.epochs
+                .iter()
+                .map(|e| (e.train_loss, e.val_loss))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(losses(&ra), losses(&rb));
+        assert_eq!(ra.epochs.len(), 2);
+        // Predictions (and hence every metric) are identical too.
+        assert_eq!(
+            a.predict(&data.test).unwrap(),
+            b.predict(&data.test).unwrap(),
+            "{yaml}"
+        );
+    }
+}
+
+#[test]
+fn training_reduces_the_validation_loss() {
+    one_thread();
+    let data = small_data(2);
+    let cfg = TrainConfig {
+        epochs: 4,
+        lr: 3e-3,
+        ..quick_cfg()
+    };
+    for yaml in TRAINED_MODELS {
+        let (_, r) = train_once(yaml, 1, &cfg, &data, None);
+        let first = r.epochs.first().unwrap().val_loss;
+        let last = r.epochs.last().unwrap().val_loss;
+        assert!(last < first, "{yaml}: validation loss {first} -> {last}");
+    }
+}
+
+/// A toy L2: Gaussian NLL of the top-mode residual with one learnable log-variance.
+/// With `use_residual: false` it ignores the base model's prediction entirely.
+struct ToyJoint {
+    vs: nn::VarStore,
+    log_var: Tensor,
+    use_residual: bool,
+    prepared: bool,
+}
+
+impl ToyJoint {
+    fn new(use_residual: bool) -> Self {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let log_var = vs.root().zeros("log_var", &[1]);
+        Self {
+            vs,
+            log_var,
+            use_residual,
+            prepared: false,
+        }
+    }
+}
+
+impl JointLoss for ToyJoint {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, _train: &cuqds_contract::Trajectories) -> PluginResult<()> {
+        self.prepared = true;
+        Ok(())
+    }
+    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+        let future = batch.future.as_ref().unwrap();
+        let sq = if self.use_residual {
+            (future - top).square().mean(Kind::Float)
+        } else {
+            future.square().mean(Kind::Float)
+        };
+        Ok(sq / self.log_var.exp() + &self.log_var)
+    }
+}
+
+#[test]
+fn joint_loss_gradient_reaches_the_base_model() {
+    one_thread();
+    let data = small_data(3);
+    // L2 alone (w1 = 0) and no weight decay: only L2's gradient can move theta.
+    let cfg = TrainConfig {
+        w1: 0.0,
+        w2: 1.0,
+        epochs: 1,
+        optimizer: "adam".into(),
+        weight_decay: 0.0,
+        ..quick_cfg()
+    };
+    let yaml = "{name: mlp, params: {hidden: [16]}}";
+    let initial = {
+        let mut m = model(yaml, 9);
+        let tm = m.trainable().unwrap();
+        tm.prepare(&data.train).unwrap();
+        weights(tm.var_store())
+    };
+    let mut toy = ToyJoint::new(true);
+    let (mut m, report) = train_once(yaml, 9, &cfg, &data, Some(&mut toy));
+    assert!(toy.prepared);
+    assert!(report.epochs[0].train_l2.is_finite());
+    let after = weights(m.trainable().unwrap().var_store());
+    assert_eq!(initial.len(), after.len());
+    let moved: Vec<&String> = initial
+        .iter()
+        .zip(&after)
+        .filter(|(a, b)| a.1 != b.1)
+        .map(|(a, _)| &a.0)
+        .collect();
+    // The mode heads and the encoder receive L2's gradient through the residual.
+    assert!(
+        moved.iter().any(|n| n.contains("heads.modes")),
+        "moved: {moved:?}"
+    );
+    assert!(moved.iter().any(|n| n.contains("encoder")), "moved: {moved:?}");
+    assert_ne!(toy.log_var.double_value(&[0]), 0.0, "omega was not stepped");
+
+    // Control: an L2 that ignores the prediction leaves theta untouched.
+    let mut blind = ToyJoint::new(false);
+    let (mut m2, _) = train_once(yaml, 9, &cfg, &data, Some(&mut blind));
+    assert_eq!(initial, weights(m2.trainable().unwrap().var_store()));
+    assert_ne!(blind.log_var.double_value(&[0]), 0.0);
+}
+
+#[test]
+fn direct_gradient_of_l2_on_theta_is_nonzero() {
+    one_thread();
+    let data = small_data(4);
+    let mut m = model("{name: mlp, params: {hidden: [16]}}", 2);
+    let tm = m.trainable().unwrap();
+    tm.prepare(&data.train).unwrap();
+    let toy = ToyJoint::new(true);
+    let idx: Vec<usize> = (0..32).collect();
+    let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
+    let fwd = tm.forward(&batch, true).unwrap();
+    let l2 = toy.loss(&batch, &fwd.top_mode(), &fwd).unwrap();
+    l2.backward();
+    let total: f64 = tm
+        .var_store()
+        .trainable_variables()
+        .iter()
+        .map(|v| v.grad())
+        .filter(|g| g.defined())
+        .map(|g| g.abs().sum(Kind::Double).double_value(&[]))
+        .sum();
+    assert!(total > 0.0);
+}
+
+/// Collects nothing: the tests read the returned results.
+struct NoSink;
+impl CellSink for NoSink {
+    fn cell_done(&mut self, _: &CellResult, _: StepColumns) -> Result<(), RunError> {
+        Ok(())
+    }
+}
+
+const EXPERIMENT: &str = "
+seed: 3
+dataset: {name: synthetic, params: {train: 400, val: 150, test: 150, obs_len: 8, pred_len: 12}}
+model: {name: mlp, params: {hidden: [32]}}
+estimator: {name: constant}
+train: {epochs: 2, batch_size: 64, device: cpu, threads: 1}
+matrix:
+  calibrator: [none, split_cp]
+";
+
+fn metrics_of(results: &[CellResult]) -> Vec<Vec<(String, Option<f64>)>> {
+    results
+        .iter()
+        .map(|r| {
+            r.metrics
+                .0
+                .iter()
+                .map(|(k, v)| (k.clone(), *v))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+fn train_json(run: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run.join("training/000/train.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+#[test]
+fn pipeline_is_deterministic_and_reuses_the_checkpoint() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = config::parse(EXPERIMENT, "t", tmp.path()).unwrap();
+    let run = |name: &str, retrain: bool| {
+        let opts = RunOptions {
+            cache: CacheOptions {
+                dir: Some(tmp.path().join(".cache")),
+                retrain,
+            },
+            run_dir: Some(tmp.path().join(name)),
+        };
+        pipeline::run_with(&exp, &QUIET, &mut NoSink, &opts).unwrap()
+    };
+    let first = run("a", false);
+    let j1 = train_json(&tmp.path().join("a"));
+    assert_eq!(j1["cached"], false);
+    assert_eq!(j1["cells"], serde_json::json!(["000", "001"]));
+    let log = std::fs::read_to_string(tmp.path().join("a/training/000/train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 3, "{log}");
+    let key = j1["key"].as_str().unwrap().to_string();
+    assert!(tmp
+        .path()
+        .join(".cache")
+        .join(&key)
+        .join("model.safetensors")
+        .exists());
+
+    // Second run: same key → cache hit, identical metrics.
+    let second = run("b", false);
+    let j2 = train_json(&tmp.path().join("b"));
+    assert_eq!(j2["cached"], true, "{j1}\n{j2}");
+    assert_eq!(j2["key"], j1["key"]);
+    assert_eq!(j2["epochs"], j1["epochs"]);
+    assert_eq!(metrics_of(&first), metrics_of(&second));
+
+    // --retrain trains again, and training is deterministic: identical metrics.
+    let third = run("c", true);
+    assert_eq!(train_json(&tmp.path().join("c"))["cached"], false);
+    assert_eq!(metrics_of(&first), metrics_of(&third));
+
+    // A different seed is a different training.
+    let exp2 = config::parse(&EXPERIMENT.replace("seed: 3", "seed: 4"), "t", tmp.path()).unwrap();
+    let opts = RunOptions {
+        cache: CacheOptions {
+            dir: Some(tmp.path().join(".cache")),
+            retrain: false,
+        },
+        run_dir: Some(tmp.path().join("d")),
+    };
+    pipeline::run_with(&exp2, &QUIET, &mut NoSink, &opts).unwrap();
+    let j4 = train_json(&tmp.path().join("d"));
+    assert_eq!(j4["cached"], false);
+    assert_ne!(j4["key"], j1["key"]);
+}
+
+#[test]
+fn a_stale_checkpoint_is_rejected_not_loaded() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = small_data(5);
+    let (mut a, _) = train_once("{name: mlp, params: {hidden: [16]}}", 1, &quick_cfg(), &data, None);
+    let path = tmp.path().join("m.safetensors");
+    cuqds::train::save_store(a.trainable().unwrap().var_store(), &path).unwrap();
+    // Same architecture: loads and reproduces the predictions.
+    let mut b = model("{name: mlp, params: {hidden: [16]}}", 2);
+    b.trainable().unwrap().prepare(&data.train).unwrap();
+    cuqds::train::load_store(b.trainable().unwrap().var_store(), &path).unwrap();
+    assert_eq!(a.predict(&data.test).unwrap(), b.predict(&data.test).unwrap());
+    // Different width: a clear error naming the tensor and both shapes.
+    let mut c = model("{name: mlp, params: {hidden: [24]}}", 2);
+    c.trainable().unwrap().prepare(&data.train).unwrap();
+    let err = cuqds::train::load_store(c.trainable().unwrap().var_store(), &path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("shape"), "{err}");
+}
+
+#[test]
+fn bad_train_settings_are_reported_together() {
+    let yaml = EXPERIMENT.replace(
+        "train: {epochs: 2, batch_size: 64, device: cpu, threads: 1}",
+        "train: {epochs: 0, optimizer: sgd, schedule: linear, grad_clip: -1, device: tpu}",
+    );
+    let err = config::parse(&yaml, "t", Path::new(".")).unwrap_err();
+    let paths: HashMap<String, String> = err
+        .0
+        .iter()
+        .map(|p| (p.path.clone(), p.message.clone()))
+        .collect();
+    for k in [
+        "train.epochs",
+        "train.optimizer",
+        "train.schedule",
+        "train.grad_clip",
+        "train.device",
+    ] {
+        assert!(paths.contains_key(k), "{k} missing from {paths:?}");
+    }
+    assert!(paths["train.optimizer"].contains("adam, adamw"));
+}
