@@ -92,7 +92,11 @@ fn train_once(
     (m, report)
 }
 
-const TRAINED_MODELS: &[&str] = &["{name: mlp, params: {hidden: [32]}}"];
+const TRAINED_MODELS: &[&str] = &[
+    "{name: mlp, params: {hidden: [32]}}",
+    "{name: linear}",
+    "{name: gru, params: {hidden: 16}}",
+];
 
 #[test]
 fn same_seed_gives_identical_weights_and_losses() {
@@ -392,4 +396,131 @@ fn bad_train_settings_are_reported_together() {
         assert!(paths.contains_key(k), "{k} missing from {paths:?}");
     }
     assert!(paths["train.optimizer"].contains("adam, adamw"));
+}
+
+/// The virtualenv's Python with PyTorch (scripts/setup.sh makes `.venv`).
+fn python() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python")
+}
+
+/// Export a small TorchScript model with the real PyTorch: an MLP over the history
+/// relative to its last point, K modes of J steps. `j_out` lets a test export a
+/// model with the wrong J.
+fn export_torchscript(path: &Path, l: usize, j_out: usize, k: usize) {
+    let script = format!(
+        r#"
+import torch
+class M(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.enc = torch.nn.Linear({l} * 2, 32)
+        self.modes = torch.nn.Linear(32, {k} * {j} * 2)
+        self.logits = torch.nn.Linear(32, {k})
+    def forward(self, history):
+        b = history.shape[0]
+        last = history[:, -1:, :]
+        h = torch.relu(self.enc((history - last).reshape(b, -1)))
+        modes = self.modes(h).reshape(b, {k}, {j}, 2) + last.unsqueeze(1)
+        return modes, self.logits(h)
+torch.manual_seed(0)
+torch.jit.script(M()).save(r"{path}")
+"#,
+        l = l,
+        j = j_out,
+        k = k,
+        path = path.display()
+    );
+    // A file, not `python -c`: torch.jit.script reads the class' source code.
+    let py = path.with_extension("py");
+    std::fs::write(&py, script).unwrap();
+    let out = std::process::Command::new(python())
+        .arg(&py)
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", python().display()));
+    assert!(
+        out.status.success(),
+        "torch.jit.script export failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn torchscript_model_runs_end_to_end_frozen_and_fine_tuned() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("user.pt");
+    export_torchscript(&file, 8, 12, 3);
+    let base = "
+seed: 1
+dataset: {name: synthetic, params: {train: 200, val: 100, test: 100, obs_len: 8, pred_len: 12}}
+model: {name: torchscript, params: {path: user.pt, modes: 3, trainable: TRAINABLE}}
+estimator: {name: constant}
+train: {epochs: 1, batch_size: 50, device: cpu, threads: 1}
+matrix:
+  calibrator: [split_cp]
+";
+    let mut mades = Vec::new();
+    for trainable in ["false", "true"] {
+        let yaml = base.replace("TRAINABLE", trainable);
+        let exp = config::parse(&yaml, "ts", tmp.path()).unwrap();
+        let opts = RunOptions {
+            cache: CacheOptions::default(),
+            run_dir: Some(tmp.path().join(format!("run-{trainable}"))),
+        };
+        let res = pipeline::run_with(&exp, &QUIET, &mut NoSink, &opts).unwrap();
+        let ade = res[0].metrics.get("min_ade_1").unwrap();
+        assert!(ade.is_finite() && ade > 0.0);
+        assert!(res[0].metrics.get("cr").unwrap().is_finite());
+        let j = train_json(&tmp.path().join(format!("run-{trainable}")));
+        // Frozen: nothing to optimise, no epochs; fine-tuned: one epoch.
+        let epochs = j["epochs"].as_array().unwrap().len();
+        assert_eq!(epochs, if trainable == "true" { 1 } else { 0 });
+        mades.push(res[0].metrics.get("min_ade_6").unwrap());
+    }
+    // Fine-tuning changed the model (and hence its accuracy).
+    assert_ne!(mades[0], mades[1]);
+
+    // Frozen predictions equal the module's own output computed by a fresh load.
+    let data = small_data(1);
+    let spec = format!("{{name: torchscript, params: {{path: {}, modes: 3}}}}", file.display());
+    let a = model(&spec, 0);
+    let p1 = a.predict(&data.test).unwrap();
+    assert_eq!(p1.modes_per_sample, 3);
+    let m = tch::CModule::load(&file).unwrap();
+    let idx: Vec<usize> = (0..data.test.len()).collect();
+    let batch = Batch::from_trajectories(&data.test, &idx, tch::Device::Cpu, false);
+    let out = m.forward_is(&[tch::IValue::Tensor(batch.history)]).unwrap();
+    let tch::IValue::Tuple(v) = out else { panic!("not a tuple") };
+    let tch::IValue::Tensor(modes) = &v[0] else { panic!() };
+    let direct: Vec<f64> = Vec::<f32>::try_from(modes.flatten(0, -1))
+        .unwrap()
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    assert_eq!(p1.modes, direct);
+}
+
+#[test]
+fn torchscript_shape_mismatch_names_expected_and_actual() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("wrong.pt");
+    export_torchscript(&file, 8, 10, 3); // J = 10, the data have 12
+    let spec = format!("{{name: torchscript, params: {{path: {}, modes: 3}}}}", file.display());
+    let mut m = model(&spec, 0);
+    let data = small_data(1);
+    let err = m
+        .trainable()
+        .unwrap()
+        .prepare(&data.train)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("[2, 3, 10, 2]"), "{err}");
+    assert!(err.contains("[2, 3, 12, 2]"), "{err}");
+    // A missing file is a configuration error naming the key.
+    let bad: PluginSpec =
+        serde_yaml::from_str("{name: torchscript, params: {path: /nonexistent/model.pt}}").unwrap();
+    let problems = MODELS.build(&bad, &ctx("model", 0)).err().unwrap();
+    assert_eq!(problems.0[0].path, "model.params.path");
 }

@@ -6,5 +6,8 @@ pub mod nets;
 
 cuqds_contract::registry!(pub static MODELS: "model", dyn BaseModel = [
     constant_velocity,
+    linear,
     mlp,
+    gru,
+    torchscript,
 ]);

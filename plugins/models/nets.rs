@@ -63,6 +63,10 @@ impl Norm {
     }
 
     /// `[B, K, J, 2]` predicted futures in metres from scaled offsets.
+    ///
+    /// (Adding a constant-velocity prior here was tried: every mode then starts at
+    /// the same extrapolation, the winner-takes-all loss trains one mode at a time,
+    /// and after 8 epochs minFDE6 was worse than without the prior.)
     pub fn output(&self, scaled: &Tensor, last: &Tensor) -> Tensor {
         scaled * &self.fut + last.unsqueeze(1)
     }
@@ -141,4 +145,24 @@ pub fn step_features(rel: &Tensor) -> Tensor {
     let vel = rel.narrow(1, 1, l - 1) - rel.narrow(1, 0, l - 1);
     let first = Tensor::zeros_like(&rel.narrow(1, 0, 1));
     Tensor::cat(&[rel.shallow_clone(), Tensor::cat(&[first, vel], 1)], 2).to_kind(Kind::Float)
+}
+
+/// Observed steps averaged for the constant-velocity prior (as `constant_velocity`'s
+/// `window`; averaging damps the observation noise of the last displacement).
+pub const CV_WINDOW: i64 = 4;
+
+/// `[B, J, 2]` constant-velocity extrapolation relative to the last observed point:
+/// step t (1-based) is t · v with v the mean displacement over the last
+/// `CV_WINDOW` observed steps (fewer if the history is shorter).
+pub fn cv_prior(history: &Tensor, pred_len: usize) -> Tensor {
+    let l = history.size()[1];
+    if l < 2 {
+        let b = history.size()[0];
+        return Tensor::zeros([b, pred_len as i64, D as i64], (Kind::Float, history.device()));
+    }
+    let w = CV_WINDOW.min(l - 1);
+    let v = (history.select(1, l - 1) - history.select(1, l - 1 - w)) / w as f64; // [B, 2]
+    let t = Tensor::arange_start(1, pred_len as i64 + 1, (Kind::Float, history.device()))
+        .view([1, -1, 1]);
+    v.unsqueeze(1) * t
 }

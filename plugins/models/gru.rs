@@ -1,0 +1,169 @@
+//! `gru`: a recurrent encoder–decoder, in the spirit of Trajectron++'s sequence
+//! models (a compact re-implementation of that family, **not** the published network:
+//! no graph, no CVAE latent, no dynamics integration beyond a velocity recurrence).
+//!
+//! ```text
+//! per step: [position − last point, velocity] ÷ hist_scale          [B, L, 4]
+//!   → GRU encoder (hidden h)                                 encoding [B, h]
+//!   → mode classifier Linear(h, K)                            logits  [B, K]
+//!   → per-mode initial decoder state tanh(Linear(h, K·h))     [B·K, h]
+//!   → GRU decoder over J steps, input [v_cv, t/J] at step t (v_cv = the mean
+//!     displacement over the last 4 observed steps), output state_t;
+//!     v_t = v_cv + Linear(h, 2)(state_t); positions = cumulative sum of v_t
+//!     × hist_scale + last point                               modes   [B, K, J, 2]
+//! ```
+//!
+//! The decoder is not autoregressive (its input does not depend on its own outputs)
+//! so that libtorch runs the J steps as one fused GRU call: an autoregressive
+//! decoder of 30 single-step calls was about an order of magnitude slower on the
+//! CPU. The velocities are corrections to constant velocity, so the model starts
+//! from the `constant_velocity` baseline. At the defaults (`hidden: 64`, K = 6) it
+//! has **52,168** parameters (independent of L and J).
+use super::nets::{self, Norm};
+use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
+use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories};
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, RNN};
+use tch::{Kind, Tensor};
+
+pub const PLUGIN: Plugin<dyn BaseModel> = Plugin {
+    summary: "GRU encoder-decoder over the history, K decoded modes and a mode classifier (trained)",
+    defaults: defaults::<Params>,
+    build: |raw, ctx| {
+        let p: Params = ctx.params(raw)?;
+        let mut c = ctx.checker();
+        c.at_least("modes", p.modes, 1);
+        c.at_least("hidden", p.hidden, 1);
+        c.finish()?;
+        Ok(Box::new(Gru::new(p, derive_seed(ctx.seed, "model"))))
+    },
+};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// K, the number of modes.
+    pub modes: usize,
+    /// Hidden size of encoder and decoder.
+    pub hidden: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            modes: 6,
+            hidden: 64,
+        }
+    }
+}
+
+struct Net {
+    norm: Norm,
+    encoder: nn::GRU,
+    decoder: nn::GRU,
+    init: nn::Linear,
+    out: nn::Linear,
+    logits: nn::Linear,
+    pred_len: usize,
+}
+
+pub struct Gru {
+    p: Params,
+    seed: u64,
+    vs: nn::VarStore,
+    net: Option<Net>,
+}
+
+impl Gru {
+    pub fn new(p: Params, seed: u64) -> Self {
+        Self {
+            p,
+            seed,
+            vs: nn::VarStore::new(tch::Device::Cpu),
+            net: None,
+        }
+    }
+}
+
+impl TrainableModel for Gru {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
+        if self.net.is_none() {
+            let root = self.vs.root();
+            let (h, k) = (self.p.hidden as i64, self.p.modes as i64);
+            let cfg = nn::RNNConfig {
+                batch_first: true,
+                ..Default::default()
+            };
+            let net = nets::seeded(self.seed, || Net {
+                norm: Norm::new(&root / "norm"),
+                encoder: nn::gru(&root / "encoder", 4, h, cfg),
+                decoder: nn::gru(&root / "decoder", 3, h, cfg),
+                init: nn::linear(&root / "init", h, k * h, Default::default()),
+                out: nn::linear(&root / "out", h, 2, Default::default()),
+                logits: nn::linear(&root / "logits", h, k, Default::default()),
+                pred_len: train.pred_len,
+            });
+            self.net = Some(net);
+        }
+        self.net.as_ref().map(|n| n.norm.fit(train)).transpose()?;
+        Ok(())
+    }
+    fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
+        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("gru"))?;
+        nets::check_pred_len(batch, net.pred_len as i64, "gru")?;
+        let (h, k) = (self.p.hidden as i64, self.p.modes as i64);
+        let (rel, last) = net.norm.input(batch);
+        let b = rel.size()[0];
+        let feats = nets::step_features(&rel);
+        // The state is built on the input's device (nn::GRU remembers the device it
+        // was created on, which is the CPU before the trainer moves the var store).
+        let zero = Tensor::zeros([1, b, h], (Kind::Float, rel.device()));
+        let (_, state) = net.encoder.seq_init(&feats, &nn::GRUState(zero));
+        let enc = state.value().squeeze_dim(0); // [B, h]
+        let logits = net.logits.forward(&enc);
+        let s0 = nn::GRUState(
+            net.init
+                .forward(&enc)
+                .tanh()
+                .view([b * k, h])
+                .unsqueeze(0),
+        );
+        let j = net.pred_len as i64;
+        let dev = rel.device();
+        // Decoder input per step: the (scaled) constant-velocity estimate and the
+        // normalised time t/J. One fused GRU call over the J steps.
+        let v0 = nets::cv_prior(&rel, 1).squeeze_dim(1); // [B, 2] scaled velocity
+        let v0k = v0.unsqueeze(1).expand([b, k, 2], false).reshape([b * k, 1, 2]);
+        let time = (Tensor::arange_start(1, j + 1, (Kind::Float, dev)) / j as f64)
+            .view([1, j, 1])
+            .expand([b * k, j, 1], false);
+        let inp = Tensor::cat(&[v0k.expand([b * k, j, 2], false), time], 2);
+        let (out, _) = net.decoder.seq_init(&inp, &s0); // [B·K, J, h]
+        let vel = &v0k + net.out.forward(&out); // [B·K, J, 2]
+        let vel = vel.view([b, k, j, 2]);
+        let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist + last.unsqueeze(1);
+        Ok(Forward {
+            modes: pos,
+            logits,
+            encoding: Some(enc),
+        })
+    }
+}
+
+impl BaseModel for Gru {
+    fn modes(&self) -> usize {
+        self.p.modes
+    }
+    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
+        self.predict_batched(data, 4096)
+    }
+    fn trainable(&mut self) -> Option<&mut dyn TrainableModel> {
+        Some(self)
+    }
+}
