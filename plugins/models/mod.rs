@@ -10,4 +10,5 @@ cuqds_contract::registry!(pub static MODELS: "model", dyn BaseModel = [
     mlp,
     gru,
     torchscript,
+    predictions,
 ]);
