@@ -96,6 +96,7 @@ const TRAINED_MODELS: &[&str] = &[
     "{name: mlp, params: {hidden: [32]}}",
     "{name: linear}",
     "{name: gru, params: {hidden: 16}}",
+    "{name: transformer, params: {dim: 16}}",
 ];
 
 #[test]
@@ -672,4 +673,60 @@ fn predictions_file_errors_are_clear() {
     write_predictions(&tmp.path().join("dup.parquet"), &ids6, &probs, &modes);
     let err = build("dup.parquet").err().unwrap();
     assert!(err.contains("duplicate sample_id"), "{err}");
+}
+
+/// The parameter counts the model docs state (defaults, L = 20, J = 30).
+#[test]
+fn documented_parameter_counts() {
+    let spec: PluginSpec = serde_yaml::from_str(
+        "{name: synthetic, params: {train: 20, val: 5, test: 5}}",
+    )
+    .unwrap();
+    let data = DATASETS.build(&spec, &ctx("dataset", 0)).unwrap().load().unwrap();
+    assert_eq!((data.train.obs_len, data.train.pred_len), (20, 30));
+    for (name, want) in [("mlp", 68_974), ("linear", 15_006), ("gru", 52_168), ("transformer", 27_054)] {
+        let mut m = model(&format!("{{name: {name}}}"), 0);
+        assert_eq!(m.modes(), 6);
+        let tm = m.trainable().unwrap();
+        tm.prepare(&data.train).unwrap();
+        assert_eq!(cuqds_contract::train::parameter_count(tm.var_store()), want, "{name}");
+    }
+}
+
+#[test]
+fn transformer_attends_to_real_neighbours_only() {
+    one_thread();
+    let spec: PluginSpec = serde_yaml::from_str(
+        "{name: synthetic, params: {train: 60, val: 20, test: 20, obs_len: 8, pred_len: 12, neighbours: 3}}",
+    )
+    .unwrap();
+    let data = DATASETS.build(&spec, &ctx("dataset", 0)).unwrap().load().unwrap();
+    let nb = data.train.neighbours.as_ref().expect("neighbours");
+    let mut m = model("{name: transformer, params: {dim: 16}}", 0);
+    let tm = m.trainable().unwrap();
+    tm.prepare(&data.train).unwrap();
+    let idx: Vec<usize> = (0..data.train.len()).collect();
+    let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
+    let out = |b: &Batch| Vec::<f32>::try_from(tm.forward(b, false).unwrap().modes.flatten(0, -1)).unwrap();
+    let with = out(&batch);
+    // Moving padded (masked) slots changes nothing; dropping all neighbours does.
+    let mask = batch.neighbour_mask.as_ref().unwrap();
+    let pad = mask.logical_not().unsqueeze(-1).unsqueeze(-1).to_kind(Kind::Float);
+    let moved = Batch {
+        history: batch.history.shallow_clone(),
+        future: None,
+        neighbours: Some(batch.neighbours.as_ref().unwrap() + pad * 100.0),
+        neighbour_mask: Some(mask.shallow_clone()),
+        pred_len: batch.pred_len,
+    };
+    assert_eq!(with, out(&moved));
+    assert!(nb.mask.iter().any(|&m| m), "the data have no real neighbour");
+    let without = Batch {
+        history: batch.history.shallow_clone(),
+        future: None,
+        neighbours: None,
+        neighbour_mask: None,
+        pred_len: batch.pred_len,
+    };
+    assert_ne!(with, out(&without));
 }

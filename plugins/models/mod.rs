@@ -9,6 +9,7 @@ cuqds_contract::registry!(pub static MODELS: "model", dyn BaseModel = [
     linear,
     mlp,
     gru,
+    transformer,
     torchscript,
     predictions,
 ]);
