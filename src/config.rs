@@ -83,12 +83,30 @@ impl TrainConfig {
     pub fn check(&self, problems: &mut Problems) {
         let mut num = |key: &str, v: f64, ok: bool, what: &str| {
             if !ok {
-                problems.push(format!("train.{key}"), format!("expected {what}, found {v}"));
+                problems.push(
+                    format!("train.{key}"),
+                    format!("expected {what}, found {v}"),
+                );
             }
         };
-        num("w1", self.w1, self.w1.is_finite() && self.w1 >= 0.0, "a finite number >= 0");
-        num("w2", self.w2, self.w2.is_finite() && self.w2 >= 0.0, "a finite number >= 0");
-        num("lr", self.lr, self.lr.is_finite() && self.lr > 0.0, "a finite number > 0");
+        num(
+            "w1",
+            self.w1,
+            self.w1.is_finite() && self.w1 >= 0.0,
+            "a finite number >= 0",
+        );
+        num(
+            "w2",
+            self.w2,
+            self.w2.is_finite() && self.w2 >= 0.0,
+            "a finite number >= 0",
+        );
+        num(
+            "lr",
+            self.lr,
+            self.lr.is_finite() && self.lr > 0.0,
+            "a finite number > 0",
+        );
         num(
             "weight_decay",
             self.weight_decay,
@@ -101,7 +119,12 @@ impl TrainConfig {
             self.lr_min.is_finite() && self.lr_min >= 0.0 && self.lr_min <= self.lr,
             "a finite number in [0, lr]",
         );
-        num("gamma", self.gamma, self.gamma > 0.0 && self.gamma <= 1.0, "a number in (0, 1]");
+        num(
+            "gamma",
+            self.gamma,
+            self.gamma > 0.0 && self.gamma <= 1.0,
+            "a number in (0, 1]",
+        );
         num(
             "grad_clip",
             self.grad_clip,
@@ -136,7 +159,12 @@ impl TrainConfig {
         };
         one_of(problems, "device", &self.device, &["auto", "cpu", "cuda"]);
         one_of(problems, "optimizer", &self.optimizer, &["adam", "adamw"]);
-        one_of(problems, "schedule", &self.schedule, &["constant", "cosine", "step"]);
+        one_of(
+            problems,
+            "schedule",
+            &self.schedule,
+            &["constant", "cosine", "step"],
+        );
     }
 }
 

@@ -46,7 +46,11 @@ pub enum TrainError {
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
     #[error("training diverged: the loss is {loss} at epoch {epoch}, batch {batch} (try a smaller train.lr or train.grad_clip)")]
-    Diverged { epoch: usize, batch: usize, loss: f64 },
+    Diverged {
+        epoch: usize,
+        batch: usize,
+        loss: f64,
+    },
     #[error("train.device is `cuda` but libtorch sees no CUDA device")]
     NoCuda,
     #[error("{context}: {source}")]
@@ -244,7 +248,11 @@ pub fn load_store(vs: &nn::VarStore, path: &Path) -> Result<(), TrainError> {
 /// Global L2 norm of all gradients; scales them down to `max` if it is larger.
 fn clip_global_norm(vars: &[Tensor], max: f64) -> f64 {
     tch::no_grad(|| {
-        let grads: Vec<Tensor> = vars.iter().map(|v| v.grad()).filter(|g| g.defined()).collect();
+        let grads: Vec<Tensor> = vars
+            .iter()
+            .map(|v| v.grad())
+            .filter(|g| g.defined())
+            .collect();
         if grads.is_empty() {
             return 0.0;
         }
@@ -283,7 +291,7 @@ fn batch_loss<'j>(
     if let Some(j) = joint {
         let l2 = j.loss(batch, &fwd.top_mode(), &fwd)?;
         l2v = l2.double_value(&[]);
-        total = total + &l2 * cfg.w2;
+        total += &l2 * cfg.w2;
     }
     Ok(Losses {
         l1: l1.double_value(&[]),
@@ -330,8 +338,11 @@ fn build_optimizer(vs: &nn::VarStore, cfg: &TrainConfig) -> Result<nn::Optimizer
     })
 }
 
+/// Deep copies of every variable of a var store.
+type Snapshot = Vec<(String, Tensor)>;
+
 /// Deep copies of every variable (for restoring the best epoch).
-fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+fn snapshot(vs: &nn::VarStore) -> Snapshot {
     tch::no_grad(|| {
         vs.variables()
             .into_iter()
@@ -496,7 +507,7 @@ impl Trainer<'_> {
         let bs = cfg.batch_size.max(1);
         let n_batches = train.len().div_ceil(bs);
         let (mut best, mut best_epoch, mut since_best) = (f64::INFINITY, 0usize, 0usize);
-        let mut best_snap: Option<(Vec<(String, Tensor)>, Option<Vec<(String, Tensor)>>)> = None;
+        let mut best_snap: Option<(Snapshot, Option<Snapshot>)> = None;
         let mut stopped_early = false;
         for epoch in 0..cfg.epochs {
             let t0 = Instant::now();

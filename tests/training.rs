@@ -87,7 +87,12 @@ fn train_once(
         tag: "test",
     };
     let report = trainer
-        .run(m.trainable().expect("trainable"), joint, &data.train, &data.val)
+        .run(
+            m.trainable().expect("trainable"),
+            joint,
+            &data.train,
+            &data.val,
+        )
         .unwrap();
     (m, report)
 }
@@ -110,7 +115,11 @@ fn same_seed_gives_identical_weights_and_losses() {
         let (mut c, _) = train_once(yaml, 6, &cfg, &data, None);
         let wa = weights(a.trainable().unwrap().var_store());
         assert_eq!(wa, weights(b.trainable().unwrap().var_store()), "{yaml}");
-        assert_ne!(wa, weights(c.trainable().unwrap().var_store()), "{yaml}: seed ignored");
+        assert_ne!(
+            wa,
+            weights(c.trainable().unwrap().var_store()),
+            "{yaml}: seed ignored"
+        );
         let losses = |r: &cuqds::train::TrainReport| {
             r.epochs
                 .iter()
@@ -226,7 +235,10 @@ fn joint_loss_gradient_reaches_the_base_model() {
         moved.iter().any(|n| n.contains("heads.modes")),
         "moved: {moved:?}"
     );
-    assert!(moved.iter().any(|n| n.contains("encoder")), "moved: {moved:?}");
+    assert!(
+        moved.iter().any(|n| n.contains("encoder")),
+        "moved: {moved:?}"
+    );
     assert_ne!(toy.log_var.double_value(&[0]), 0.0, "omega was not stepped");
 
     // Control: an L2 that ignores the prediction leaves theta untouched.
@@ -358,14 +370,23 @@ fn a_stale_checkpoint_is_rejected_not_loaded() {
     one_thread();
     let tmp = tempfile::tempdir().unwrap();
     let data = small_data(5);
-    let (mut a, _) = train_once("{name: mlp, params: {hidden: [16]}}", 1, &quick_cfg(), &data, None);
+    let (mut a, _) = train_once(
+        "{name: mlp, params: {hidden: [16]}}",
+        1,
+        &quick_cfg(),
+        &data,
+        None,
+    );
     let path = tmp.path().join("m.safetensors");
     cuqds::train::save_store(a.trainable().unwrap().var_store(), &path).unwrap();
     // Same architecture: loads and reproduces the predictions.
     let mut b = model("{name: mlp, params: {hidden: [16]}}", 2);
     b.trainable().unwrap().prepare(&data.train).unwrap();
     cuqds::train::load_store(b.trainable().unwrap().var_store(), &path).unwrap();
-    assert_eq!(a.predict(&data.test).unwrap(), b.predict(&data.test).unwrap());
+    assert_eq!(
+        a.predict(&data.test).unwrap(),
+        b.predict(&data.test).unwrap()
+    );
     // Different width: a clear error naming the tensor and both shapes.
     let mut c = model("{name: mlp, params: {hidden: [24]}}", 2);
     c.trainable().unwrap().prepare(&data.train).unwrap();
@@ -484,7 +505,10 @@ matrix:
 
     // Frozen predictions equal the module's own output computed by a fresh load.
     let data = small_data(1);
-    let spec = format!("{{name: torchscript, params: {{path: {}, modes: 3}}}}", file.display());
+    let spec = format!(
+        "{{name: torchscript, params: {{path: {}, modes: 3}}}}",
+        file.display()
+    );
     let a = model(&spec, 0);
     let p1 = a.predict(&data.test).unwrap();
     assert_eq!(p1.modes_per_sample, 3);
@@ -492,8 +516,12 @@ matrix:
     let idx: Vec<usize> = (0..data.test.len()).collect();
     let batch = Batch::from_trajectories(&data.test, &idx, tch::Device::Cpu, false);
     let out = m.forward_is(&[tch::IValue::Tensor(batch.history)]).unwrap();
-    let tch::IValue::Tuple(v) = out else { panic!("not a tuple") };
-    let tch::IValue::Tensor(modes) = &v[0] else { panic!() };
+    let tch::IValue::Tuple(v) = out else {
+        panic!("not a tuple")
+    };
+    let tch::IValue::Tensor(modes) = &v[0] else {
+        panic!()
+    };
     let direct: Vec<f64> = Vec::<f32>::try_from(modes.flatten(0, -1))
         .unwrap()
         .into_iter()
@@ -508,7 +536,10 @@ fn torchscript_shape_mismatch_names_expected_and_actual() {
     let tmp = tempfile::tempdir().unwrap();
     let file = tmp.path().join("wrong.pt");
     export_torchscript(&file, 8, 10, 3); // J = 10, the data have 12
-    let spec = format!("{{name: torchscript, params: {{path: {}, modes: 3}}}}", file.display());
+    let spec = format!(
+        "{{name: torchscript, params: {{path: {}, modes: 3}}}}",
+        file.display()
+    );
     let mut m = model(&spec, 0);
     let data = small_data(1);
     let err = m
@@ -537,7 +568,10 @@ fn write_predictions(path: &Path, ids: &[u64], probs: &[Vec<f64>], modes: &[Vec<
         ))
     };
     let batch = arrow::record_batch::RecordBatch::try_from_iter([
-        ("sample_id", Arc::new(UInt64Array::from(ids.to_vec())) as ArrayRef),
+        (
+            "sample_id",
+            Arc::new(UInt64Array::from(ids.to_vec())) as ArrayRef,
+        ),
         ("probs", list(probs)),
         ("modes", list(modes)),
     ])
@@ -549,7 +583,10 @@ fn write_predictions(path: &Path, ids: &[u64], probs: &[Vec<f64>], modes: &[Vec<
 }
 
 /// Rows (ids, probs, modes) of a model's predictions on the given streams.
-fn rows_of(m: &dyn BaseModel, streams: &[&cuqds_contract::Trajectories]) -> (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<f64>>) {
+fn rows_of(
+    m: &dyn BaseModel,
+    streams: &[&cuqds_contract::Trajectories],
+) -> (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<f64>>) {
     let (mut ids, mut probs, mut modes) = (Vec::new(), Vec::new(), Vec::new());
     for s in streams {
         let p = m.predict(s).unwrap();
@@ -630,9 +667,17 @@ fn predictions_file_errors_are_clear() {
 
     // A missing test id.
     let n = ids.len();
-    write_predictions(&tmp.path().join("missing.parquet"), &ids[..n - 1], &probs[..n - 1], &modes[..n - 1]);
+    write_predictions(
+        &tmp.path().join("missing.parquet"),
+        &ids[..n - 1],
+        &probs[..n - 1],
+        &modes[..n - 1],
+    );
     let err = predict_both(build("missing.parquet").unwrap()).unwrap_err();
-    assert!(err.contains("no predictions for sample id(s)") && err.contains(&ids[n - 1].to_string()), "{err}");
+    assert!(
+        err.contains("no predictions for sample id(s)") && err.contains(&ids[n - 1].to_string()),
+        "{err}"
+    );
 
     // An extra id (neither validation nor test).
     let mut ids2 = ids.clone();
@@ -643,7 +688,10 @@ fn predictions_file_errors_are_clear() {
     modes2.push(modes[0].clone());
     write_predictions(&tmp.path().join("extra.parquet"), &ids2, &probs2, &modes2);
     let err = predict_both(build("extra.parquet").unwrap()).unwrap_err();
-    assert!(err.contains("987654321") && err.contains("neither validation nor test"), "{err}");
+    assert!(
+        err.contains("987654321") && err.contains("neither validation nor test"),
+        "{err}"
+    );
 
     // Wrong list length of `modes` (one step short).
     let mut modes3 = modes.clone();
@@ -651,14 +699,22 @@ fn predictions_file_errors_are_clear() {
     modes3[3].truncate(short);
     write_predictions(&tmp.path().join("short.parquet"), &ids, &probs, &modes3);
     let err = predict_both(build("short.parquet").unwrap()).unwrap_err();
-    assert!(err.contains("row 3") && err.contains("expected K·J·2"), "{err}");
+    assert!(
+        err.contains("row 3") && err.contains("expected K·J·2"),
+        "{err}"
+    );
 
     // Wrong number of probabilities: found when the file is read (config check).
     let mut probs4 = probs.clone();
     probs4[5].push(0.1);
     write_predictions(&tmp.path().join("probs.parquet"), &ids, &probs4, &modes);
     let err = build("probs.parquet").err().unwrap();
-    assert!(err.contains("model.params.path") && err.contains("row 5") && err.contains("expected K = 2"), "{err}");
+    assert!(
+        err.contains("model.params.path")
+            && err.contains("row 5")
+            && err.contains("expected K = 2"),
+        "{err}"
+    );
 
     // NaN.
     let mut modes5 = modes.clone();
@@ -678,18 +734,29 @@ fn predictions_file_errors_are_clear() {
 /// The parameter counts the model docs state (defaults, L = 20, J = 30).
 #[test]
 fn documented_parameter_counts() {
-    let spec: PluginSpec = serde_yaml::from_str(
-        "{name: synthetic, params: {train: 20, val: 5, test: 5}}",
-    )
-    .unwrap();
-    let data = DATASETS.build(&spec, &ctx("dataset", 0)).unwrap().load().unwrap();
+    let spec: PluginSpec =
+        serde_yaml::from_str("{name: synthetic, params: {train: 20, val: 5, test: 5}}").unwrap();
+    let data = DATASETS
+        .build(&spec, &ctx("dataset", 0))
+        .unwrap()
+        .load()
+        .unwrap();
     assert_eq!((data.train.obs_len, data.train.pred_len), (20, 30));
-    for (name, want) in [("mlp", 68_974), ("linear", 15_006), ("gru", 52_168), ("transformer", 27_054)] {
+    for (name, want) in [
+        ("mlp", 68_974),
+        ("linear", 15_006),
+        ("gru", 52_168),
+        ("transformer", 27_054),
+    ] {
         let mut m = model(&format!("{{name: {name}}}"), 0);
         assert_eq!(m.modes(), 6);
         let tm = m.trainable().unwrap();
         tm.prepare(&data.train).unwrap();
-        assert_eq!(cuqds_contract::train::parameter_count(tm.var_store()), want, "{name}");
+        assert_eq!(
+            cuqds_contract::train::parameter_count(tm.var_store()),
+            want,
+            "{name}"
+        );
     }
 }
 
@@ -700,18 +767,28 @@ fn transformer_attends_to_real_neighbours_only() {
         "{name: synthetic, params: {train: 60, val: 20, test: 20, obs_len: 8, pred_len: 12, neighbours: 3}}",
     )
     .unwrap();
-    let data = DATASETS.build(&spec, &ctx("dataset", 0)).unwrap().load().unwrap();
+    let data = DATASETS
+        .build(&spec, &ctx("dataset", 0))
+        .unwrap()
+        .load()
+        .unwrap();
     let nb = data.train.neighbours.as_ref().expect("neighbours");
     let mut m = model("{name: transformer, params: {dim: 16}}", 0);
     let tm = m.trainable().unwrap();
     tm.prepare(&data.train).unwrap();
     let idx: Vec<usize> = (0..data.train.len()).collect();
     let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
-    let out = |b: &Batch| Vec::<f32>::try_from(tm.forward(b, false).unwrap().modes.flatten(0, -1)).unwrap();
+    let out = |b: &Batch| {
+        Vec::<f32>::try_from(tm.forward(b, false).unwrap().modes.flatten(0, -1)).unwrap()
+    };
     let with = out(&batch);
     // Moving padded (masked) slots changes nothing; dropping all neighbours does.
     let mask = batch.neighbour_mask.as_ref().unwrap();
-    let pad = mask.logical_not().unsqueeze(-1).unsqueeze(-1).to_kind(Kind::Float);
+    let pad = mask
+        .logical_not()
+        .unsqueeze(-1)
+        .unsqueeze(-1)
+        .to_kind(Kind::Float);
     let moved = Batch {
         history: batch.history.shallow_clone(),
         future: None,
@@ -720,7 +797,10 @@ fn transformer_attends_to_real_neighbours_only() {
         pred_len: batch.pred_len,
     };
     assert_eq!(with, out(&moved));
-    assert!(nb.mask.iter().any(|&m| m), "the data have no real neighbour");
+    assert!(
+        nb.mask.iter().any(|&m| m),
+        "the data have no real neighbour"
+    );
     let without = Batch {
         history: batch.history.shallow_clone(),
         future: None,
@@ -729,4 +809,33 @@ fn transformer_attends_to_real_neighbours_only() {
         pred_len: batch.pred_len,
     };
     assert_ne!(with, out(&without));
+}
+
+#[test]
+fn early_stopping_restores_the_best_epoch() {
+    one_thread();
+    let data = small_data(8);
+    let yaml = "{name: mlp, params: {hidden: [16]}}";
+    // No later epoch can beat the first by more than min_delta: stop after
+    // `patience` = 1 more epoch and restore epoch 1's weights.
+    let cfg = TrainConfig {
+        epochs: 5,
+        patience: 1,
+        min_delta: 1e9,
+        ..quick_cfg()
+    };
+    let (mut a, ra) = train_once(yaml, 3, &cfg, &data, None);
+    assert_eq!(ra.epochs.len(), 2);
+    assert!(ra.stopped_early);
+    assert_eq!(ra.best_epoch, 1);
+    // The same first epoch without early stopping (the schedule starts at `lr` in both).
+    let one = TrainConfig {
+        epochs: 1,
+        ..quick_cfg()
+    };
+    let (mut b, _) = train_once(yaml, 3, &one, &data, None);
+    assert_eq!(
+        weights(a.trainable().unwrap().var_store()),
+        weights(b.trainable().unwrap().var_store())
+    );
 }

@@ -14,8 +14,8 @@
 pub mod data;
 pub mod error;
 pub mod params;
-pub mod traits;
 pub mod train;
+pub mod traits;
 
 pub use data::{DatasetInfo, Neighbours, Predictions, Sigmas, Splits, Trajectories, D};
 pub use error::{PluginError, PluginResult, Problem, Problems};

@@ -163,9 +163,11 @@ pub fn winner_by_fde(modes: &Tensor, future: &Tensor) -> Tensor {
     tch::no_grad(|| {
         let last_pred = modes.select(2, -1); // [B, K, 2]
         let last_true = future.select(1, -1).unsqueeze(1); // [B, 1, 2]
-        let fde = (last_pred - last_true)
-            .square()
-            .sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+        let fde = (last_pred - last_true).square().sum_dim_intlist(
+            [-1i64].as_slice(),
+            false,
+            Kind::Float,
+        );
         // argmin returns the first minimum on CPU and CUDA.
         fde.argmin(-1, false)
     })
@@ -248,7 +250,11 @@ pub fn predict_batched<M: TrainableModel + ?Sized>(
             )));
         }
         out.modes_per_sample = k;
-        let modes = fwd.modes.to_kind(Kind::Double).to_device(Device::Cpu).contiguous();
+        let modes = fwd
+            .modes
+            .to_kind(Kind::Double)
+            .to_device(Device::Cpu)
+            .contiguous();
         let probs = fwd
             .logits
             .to_kind(Kind::Double)
@@ -334,8 +340,8 @@ mod tests {
     #[test]
     fn winner_is_the_mode_with_smallest_final_displacement() {
         // Two modes, J = 2: mode 1 is further away on average but closer at the end.
-        let modes = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 5.0, 0.0, 2.0, 0.0])
-            .view([1, 2, 2, 2]);
+        let modes =
+            Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 5.0, 0.0, 2.0, 0.0]).view([1, 2, 2, 2]);
         let future = Tensor::from_slice(&[0.0f32, 0.0, 2.0, 0.0]).view([1, 2, 2]);
         assert_eq!(winner_by_fde(&modes, &future).int64_value(&[0]), 1);
         let fwd = Forward {
@@ -345,7 +351,10 @@ mod tests {
         };
         // top mode follows the logits, not the winner
         let top = fwd.top_mode();
-        assert_eq!(Vec::<f32>::try_from(top.view([-1])).unwrap(), vec![0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(top.view([-1])).unwrap(),
+            vec![0.0, 0.0, 1.0, 0.0]
+        );
     }
 
     #[test]
@@ -362,7 +371,10 @@ mod tests {
         };
         multimodal_loss(&fwd, &future).backward();
         let g = Vec::<f32>::try_from(modes.grad().view([-1])).unwrap();
-        assert!(g[..4].iter().all(|&v| v == 0.0), "loser got a gradient: {g:?}");
+        assert!(
+            g[..4].iter().all(|&v| v == 0.0),
+            "loser got a gradient: {g:?}"
+        );
         assert!(g[4..].iter().any(|&v| v != 0.0));
         // cross-entropy pushes the winner's logit up
         let gl = Vec::<f32>::try_from(logits.grad().view([-1])).unwrap();

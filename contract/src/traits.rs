@@ -113,5 +113,7 @@ pub trait Calibrator: Send {
 #[inline]
 pub fn is_miss(score: f64, threshold: f64) -> bool {
     // Written as a partial comparison on purpose: NaN compares as "not covered".
-    score.partial_cmp(&threshold).is_none_or(|o| o == std::cmp::Ordering::Greater)
+    score
+        .partial_cmp(&threshold)
+        .is_none_or(|o| o == std::cmp::Ordering::Greater)
 }

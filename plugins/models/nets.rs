@@ -77,7 +77,12 @@ pub fn mlp(p: nn::Path, dims: &[i64]) -> nn::Sequential {
     let mut s = nn::seq();
     for (i, w) in dims.windows(2).enumerate() {
         s = s
-            .add(nn::linear(&p / format!("fc{i}"), w[0], w[1], Default::default()))
+            .add(nn::linear(
+                &p / format!("fc{i}"),
+                w[0],
+                w[1],
+                Default::default(),
+            ))
             .add_fn(|x| x.relu());
     }
     s
@@ -158,7 +163,10 @@ pub fn cv_prior(history: &Tensor, pred_len: usize) -> Tensor {
     let l = history.size()[1];
     if l < 2 {
         let b = history.size()[0];
-        return Tensor::zeros([b, pred_len as i64, D as i64], (Kind::Float, history.device()));
+        return Tensor::zeros(
+            [b, pred_len as i64, D as i64],
+            (Kind::Float, history.device()),
+        );
     }
     let w = CV_WINDOW.min(l - 1);
     let v = (history.select(1, l - 1) - history.select(1, l - 1 - w)) / w as f64; // [B, 2]

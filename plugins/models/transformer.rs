@@ -40,7 +40,7 @@ pub const PLUGIN: Plugin<dyn BaseModel> = Plugin {
         c.at_least("dim", p.dim, 1);
         c.require(
             "dim",
-            p.heads > 0 && p.dim % p.heads == 0,
+            p.heads > 0 && p.dim.is_multiple_of(p.heads),
             "a multiple of `heads`",
             p.dim,
         );
