@@ -271,6 +271,18 @@ fn clip_global_norm(vars: &[Tensor], max: f64) -> f64 {
     })
 }
 
+/// A one-element loss as a 0-dimensional tensor (plugins may return `[1]`).
+fn scalar(t: Tensor, what: &str) -> Result<Tensor, TrainError> {
+    if t.numel() != 1 {
+        return Err(PluginError::runtime(format!(
+            "{what} must be a scalar, got a tensor of shape {:?}",
+            t.size()
+        ))
+        .into());
+    }
+    Ok(t.reshape([] as [i64; 0]))
+}
+
 struct Losses {
     total: Tensor,
     l1: f64,
@@ -285,14 +297,20 @@ fn batch_loss<'j>(
     train: bool,
 ) -> Result<Losses, TrainError> {
     let fwd = model.forward(batch, train)?;
-    let l1 = model.loss(batch, &fwd)?;
-    let mut total = &l1 * cfg.w1;
+    let l1 = scalar(model.loss(batch, &fwd)?, "the model's loss L1")?;
     let mut l2v = f64::NAN;
-    if let Some(j) = joint {
-        let l2 = j.loss(batch, &fwd.top_mode(), &fwd)?;
-        l2v = l2.double_value(&[]);
-        total += &l2 * cfg.w2;
-    }
+    // Not `+=`: on tensors that is an in-place add, which would modify L1's graph.
+    let total = match joint {
+        Some(j) => {
+            let l2 = scalar(
+                j.loss(batch, &fwd.top_mode(), &fwd)?,
+                "the estimator's loss L2",
+            )?;
+            l2v = l2.double_value(&[]);
+            &l1 * cfg.w1 + &l2 * cfg.w2
+        }
+        None => &l1 * cfg.w1,
+    };
     Ok(Losses {
         l1: l1.double_value(&[]),
         l2: l2v,
