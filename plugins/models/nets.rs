@@ -174,3 +174,34 @@ pub fn cv_prior(history: &Tensor, pred_len: usize) -> Tensor {
         .view([1, -1, 1]);
     v.unsqueeze(1) * t
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cv_prior_extrapolates_the_mean_recent_velocity() {
+        // x = 0, 1, 2, 3, 5 (last displacement 2, mean over the last 4 steps 1.25)
+        let h = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0, 5.0, 0.0])
+            .view([1, 5, 2]);
+        let p = Vec::<f32>::try_from(cv_prior(&h, 2).flatten(0, -1)).unwrap();
+        assert_eq!(p, vec![1.25, 0.0, 2.5, 0.0]);
+    }
+
+    #[test]
+    fn norm_measures_rms_relative_to_the_last_point() {
+        let mut t = Trajectories::new(2, 1, 0.1);
+        t.scene_names = vec!["s".into()];
+        t.ids.push(0);
+        t.scene.push(0);
+        t.timestamp.push(0.0);
+        // history (3, 4) then (5, 4): offsets (-2, 0), (0, 0); future (5, 8): (0, 4)
+        t.history.extend([3.0, 4.0, 5.0, 4.0]);
+        t.future.extend([5.0, 8.0]);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let n = Norm::new(vs.root());
+        n.fit(&t).unwrap();
+        assert_eq!(n.hist.double_value(&[0]), 1.0); // sqrt(4 / 4)
+        assert!((n.fut.double_value(&[0]) - 8f64.sqrt()).abs() < 1e-6); // sqrt(16 / 2)
+    }
+}
