@@ -6,7 +6,7 @@
 //!   implementation takes about 0.19 s per step).
 //!
 //! Run with `cargo bench --bench estimators`.
-use cuqds::contract::{BuildCtx, Calibrator, PluginSpec};
+use cuqds::contract::{BuildCtx, PluginSpec};
 use cuqds::plugins::estimators::gpr::gp_variance;
 use std::time::Instant;
 use tch::{Kind, Tensor};

@@ -46,6 +46,10 @@ enum Command {
         /// groups, so no two shards train the same model. Combine with `cuqds merge`.
         #[arg(long, value_parser = parse_shard)]
         shard: Option<(usize, usize)>,
+        /// Train every model even when a cached checkpoint of the same training exists
+        /// (checkpoints are cached in `<out>/../.cache/`, e.g. `results/.cache/`).
+        #[arg(long)]
+        retrain: bool,
     },
     /// Draw a run's plots (rolling coverage, q_t, half-width per calibrator) into
     /// RUN_DIR/plots/ as SVG and PNG.
@@ -222,6 +226,7 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
             resume,
             jobs,
             shard,
+            retrain,
             ..
         } => run(
             &config,
@@ -230,6 +235,7 @@ fn dispatch(cli: Cli) -> Result<(), Failure> {
                 resume,
                 jobs,
                 shard,
+                retrain,
             },
             progress,
         ),
@@ -335,6 +341,7 @@ struct RunFlags {
     resume: bool,
     jobs: usize,
     shard: Option<(usize, usize)>,
+    retrain: bool,
 }
 
 fn parse_shard(s: &str) -> Result<(usize, usize), String> {
@@ -491,7 +498,14 @@ fn run(
         // libtorch's intra-op pool is process-wide: share the cores among the jobs.
         tch::set_num_threads((cores / jobs).max(1) as i32);
     }
-    let results = pipeline::run(&exp, &progress, &sink, jobs)?;
+    let opts = pipeline::RunOptions {
+        cache: cuqds::train::CacheOptions {
+            dir: Some(cuqds::train::default_cache_dir(&dir)),
+            retrain: flags.retrain,
+        },
+        run_dir: Some(dir.clone()),
+    };
+    let results = pipeline::run(&exp, &progress, &sink, jobs, &opts)?;
     let md = sink.write_summary(&exp, &results).map_err(RunError::from)?;
     println!("{md}");
     if exp

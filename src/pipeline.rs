@@ -28,6 +28,8 @@ pub enum RunError {
     Plugin(#[from] PluginError),
     #[error("{0}")]
     Output(#[from] crate::output::OutputError),
+    #[error("training: {0}")]
+    Train(#[from] crate::train::TrainError),
 }
 
 impl RunError {
@@ -36,6 +38,8 @@ impl RunError {
         match self {
             RunError::Config(_) => 2,
             RunError::Plugin(e) if e.is_bad_input() => 2,
+            RunError::Train(crate::train::TrainError::Plugin(e)) if e.is_bad_input() => 2,
+            RunError::Train(crate::train::TrainError::NoCuda) => 2,
             _ => 1,
         }
     }
@@ -212,6 +216,15 @@ fn scores(score: &dyn cuqds_contract::Score, s: &Stream, sigma: &Sigmas) -> Vec<
         .collect()
 }
 
+/// How the training stage treats checkpoints and where it writes its logs.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Checkpoint cache (none by default: library callers and tests opt in).
+    pub cache: crate::train::CacheOptions,
+    /// The run directory: per-training logs go to `<run_dir>/training/<first cell>/`.
+    pub run_dir: Option<std::path::PathBuf>,
+}
+
 /// Cells grouped by [`CellConfig::inference_key`], groups in order of first appearance:
 /// one training and one inference pass per group.
 pub fn groups(cells: &[Cell]) -> Vec<Vec<&Cell>> {
@@ -239,9 +252,10 @@ pub fn run(
     progress: &Progress,
     sink: &dyn CellSink,
     jobs: usize,
+    opts: &RunOptions,
 ) -> Result<Vec<CellResult>, RunError> {
     let groups = groups(&exp.cells);
-    let data_cache: Mutex<HashMap<String, Arc<Splits>>> = Mutex::new(HashMap::new());
+    let data_cache: Mutex<HashMap<String, (Arc<Splits>, String)>> = Mutex::new(HashMap::new());
     let cells_bar = progress.bar(exp.cells.len() as u64, "cells");
     let next = AtomicUsize::new(0);
     let outcome: Mutex<Vec<Result<Vec<CellResult>, RunError>>> = Mutex::new(Vec::new());
@@ -278,6 +292,7 @@ pub fn run(
                 progress,
                 sink,
                 &cells_bar,
+                opts,
             )
             .map(|mut r| {
                 r.extend(done);
@@ -309,10 +324,11 @@ fn run_group(
     gi: usize,
     ngroups: usize,
     cells: &[&Cell],
-    data_cache: &Mutex<HashMap<String, Arc<Splits>>>,
+    data_cache: &Mutex<HashMap<String, (Arc<Splits>, String)>>,
     progress: &Progress,
     sink: &dyn CellSink,
     cells_bar: &indicatif::ProgressBar,
+    opts: &RunOptions,
 ) -> Result<Vec<CellResult>, RunError> {
     let base = exp.base_dir.as_path();
     let mut results = Vec::new();
@@ -324,7 +340,7 @@ fn run_group(
         .lock()
         .ok()
         .and_then(|c| c.get(&data_key).cloned());
-    let splits = match cached {
+    let (splits, described) = match cached {
         Some(s) => s,
         None => {
             let sp = progress.spinner(format!("{tag} loading dataset {}", cfg.dataset.name));
@@ -348,17 +364,47 @@ fn run_group(
                 })?;
             }
             sp.finish();
+            let d = ds.describe();
             if let Ok(mut c) = data_cache.lock() {
-                c.insert(data_key, s.clone());
+                c.insert(data_key, (s.clone(), d.clone()));
             }
-            s
+            (s, d)
         }
     };
 
+    // Training stage (SPEC §3 step 1): gradient-trained models go through the
+    // trainer (joint loss with the estimator's hook, checkpoint cache); others fit.
     let mut model = build(&MODELS, &cfg.model, "model", cfg, base)?;
-    let sp = progress.spinner(format!("{tag} training {}", cfg.model.name));
-    model.fit(&splits.train, &splits.val)?;
     let mut est = build(&ESTIMATORS, &cfg.estimator, "estimator", cfg, base)?;
+    if let Some(tm) = model.trainable() {
+        progress.note(format!("{tag} training {}", cfg.model.name));
+        let trainer = crate::train::Trainer {
+            cfg: &cfg.train,
+            seed: cfg.seed,
+            dataset: &described,
+            model_spec: &cfg.model,
+            estimator_spec: &cfg.estimator,
+            cache: &opts.cache,
+            progress,
+            tag: &tag,
+        };
+        let report = trainer.run(tm, est.joint(), &splits.train, &splits.val)?;
+        if !report.cached {
+            progress.note(format!(
+                "{tag} trained {} ({} parameters) in {:.1}s, {:.0} samples/s",
+                cfg.model.name, report.model_parameters, report.seconds, report.samples_per_second
+            ));
+        }
+        if let Some(dir) = &opts.run_dir {
+            let ids: Vec<String> = cells.iter().map(|c| c.id.clone()).collect();
+            crate::train::write_run_log(&dir.join("training").join(&cells[0].id), &report, &ids)?;
+        }
+    } else {
+        let sp = progress.spinner(format!("{tag} fitting {}", cfg.model.name));
+        model.fit(&splits.train, &splits.val)?;
+        sp.finish();
+    }
+    let sp = progress.spinner(format!("{tag} fitting estimator {}", cfg.estimator.name));
     est.fit(&splits.train, model.as_ref())?;
     sp.finish();
 

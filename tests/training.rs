@@ -1,0 +1,841 @@
+//! Training: determinism, checkpoint cache, the joint-loss gradient, user models.
+//!
+//! Everything runs at one libtorch thread on small synthetic data (1–2 epochs).
+use cuqds::config::{self, TrainConfig};
+use cuqds::pipeline::{self, CellResult, CellSink, RunError, RunOptions, StepColumns};
+use cuqds::progress::Progress;
+use cuqds::train::{CacheOptions, Trainer};
+use cuqds_contract::train::{Batch, Forward, JointLoss};
+use cuqds_contract::{BaseModel, BuildCtx, PluginResult, PluginSpec, Splits};
+use cuqds_plugins::{DATASETS, MODELS};
+use std::collections::HashMap;
+use std::path::Path;
+use tch::{nn, Kind, Tensor};
+
+const QUIET: Progress = Progress { quiet: true };
+
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
+fn ctx(path: &str, seed: u64) -> BuildCtx<'static> {
+    BuildCtx {
+        path: path.into(),
+        alpha: 0.1,
+        seed,
+        base_dir: Path::new("."),
+    }
+}
+
+fn small_data(seed: u64) -> Splits {
+    let spec: PluginSpec = serde_yaml::from_str(
+        "{name: synthetic, params: {train: 300, val: 100, test: 100, obs_len: 8, pred_len: 12}}",
+    )
+    .unwrap();
+    DATASETS
+        .build(&spec, &ctx("dataset", seed))
+        .unwrap()
+        .load()
+        .unwrap()
+}
+
+fn model(yaml: &str, seed: u64) -> Box<dyn BaseModel> {
+    let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
+    MODELS.build(&spec, &ctx("model", seed)).unwrap()
+}
+
+fn quick_cfg() -> TrainConfig {
+    TrainConfig {
+        epochs: 2,
+        batch_size: 64,
+        lr: 1e-3,
+        device: "cpu".into(),
+        threads: 1,
+        ..Default::default()
+    }
+}
+
+fn weights(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
+    let mut v: Vec<(String, Vec<f32>)> = vs
+        .variables()
+        .into_iter()
+        .map(|(k, t)| (k, Vec::<f32>::try_from(t.detach().flatten(0, -1)).unwrap()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn train_once(
+    yaml: &str,
+    seed: u64,
+    cfg: &TrainConfig,
+    data: &Splits,
+    joint: Option<&mut dyn JointLoss>,
+) -> (Box<dyn BaseModel>, cuqds::train::TrainReport) {
+    let mut m = model(yaml, seed);
+    let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
+    let est = PluginSpec::named("toy");
+    let cache = CacheOptions::default();
+    let trainer = Trainer {
+        cfg,
+        seed,
+        dataset: "small",
+        model_spec: &spec,
+        estimator_spec: &est,
+        cache: &cache,
+        progress: &QUIET,
+        tag: "test",
+    };
+    let report = trainer
+        .run(
+            m.trainable().expect("trainable"),
+            joint,
+            &data.train,
+            &data.val,
+        )
+        .unwrap();
+    (m, report)
+}
+
+const TRAINED_MODELS: &[&str] = &[
+    "{name: mlp, params: {hidden: [32]}}",
+    "{name: linear}",
+    "{name: gru, params: {hidden: 16}}",
+    "{name: transformer, params: {dim: 16}}",
+];
+
+#[test]
+fn same_seed_gives_identical_weights_and_losses() {
+    one_thread();
+    let data = small_data(1);
+    let cfg = quick_cfg();
+    for yaml in TRAINED_MODELS {
+        let (mut a, ra) = train_once(yaml, 5, &cfg, &data, None);
+        let (mut b, rb) = train_once(yaml, 5, &cfg, &data, None);
+        let (mut c, _) = train_once(yaml, 6, &cfg, &data, None);
+        let wa = weights(a.trainable().unwrap().var_store());
+        assert_eq!(wa, weights(b.trainable().unwrap().var_store()), "{yaml}");
+        assert_ne!(
+            wa,
+            weights(c.trainable().unwrap().var_store()),
+            "{yaml}: seed ignored"
+        );
+        let losses = |r: &cuqds::train::TrainReport| {
+            r.epochs
+                .iter()
+                .map(|e| (e.train_loss, e.val_loss))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(losses(&ra), losses(&rb));
+        assert_eq!(ra.epochs.len(), 2);
+        // Predictions (and hence every metric) are identical too.
+        assert_eq!(
+            a.predict(&data.test).unwrap(),
+            b.predict(&data.test).unwrap(),
+            "{yaml}"
+        );
+    }
+}
+
+#[test]
+fn training_reduces_the_validation_loss() {
+    one_thread();
+    let data = small_data(2);
+    let cfg = TrainConfig {
+        epochs: 4,
+        lr: 3e-3,
+        ..quick_cfg()
+    };
+    for yaml in TRAINED_MODELS {
+        let (_, r) = train_once(yaml, 1, &cfg, &data, None);
+        let first = r.epochs.first().unwrap().val_loss;
+        let last = r.epochs.last().unwrap().val_loss;
+        assert!(last < first, "{yaml}: validation loss {first} -> {last}");
+    }
+}
+
+/// A toy L2: Gaussian NLL of the top-mode residual with one learnable log-variance.
+/// With `use_residual: false` it ignores the base model's prediction entirely.
+struct ToyJoint {
+    vs: nn::VarStore,
+    log_var: Tensor,
+    use_residual: bool,
+    prepared: bool,
+}
+
+impl ToyJoint {
+    fn new(use_residual: bool) -> Self {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let log_var = vs.root().zeros("log_var", &[1]);
+        Self {
+            vs,
+            log_var,
+            use_residual,
+            prepared: false,
+        }
+    }
+}
+
+impl JointLoss for ToyJoint {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, _train: &cuqds_contract::Trajectories) -> PluginResult<()> {
+        self.prepared = true;
+        Ok(())
+    }
+    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+        let future = batch.future.as_ref().unwrap();
+        let sq = if self.use_residual {
+            (future - top).square().mean(Kind::Float)
+        } else {
+            future.square().mean(Kind::Float)
+        };
+        Ok(sq / self.log_var.exp() + &self.log_var)
+    }
+}
+
+#[test]
+fn joint_loss_gradient_reaches_the_base_model() {
+    one_thread();
+    let data = small_data(3);
+    // L2 alone (w1 = 0) and no weight decay: only L2's gradient can move theta.
+    let cfg = TrainConfig {
+        w1: 0.0,
+        w2: 1.0,
+        epochs: 1,
+        optimizer: "adam".into(),
+        weight_decay: 0.0,
+        ..quick_cfg()
+    };
+    let yaml = "{name: mlp, params: {hidden: [16]}}";
+    let initial = {
+        let mut m = model(yaml, 9);
+        let tm = m.trainable().unwrap();
+        tm.prepare(&data.train).unwrap();
+        weights(tm.var_store())
+    };
+    let mut toy = ToyJoint::new(true);
+    let (mut m, report) = train_once(yaml, 9, &cfg, &data, Some(&mut toy));
+    assert!(toy.prepared);
+    assert!(report.epochs[0].train_l2.is_finite());
+    let after = weights(m.trainable().unwrap().var_store());
+    assert_eq!(initial.len(), after.len());
+    let moved: Vec<&String> = initial
+        .iter()
+        .zip(&after)
+        .filter(|(a, b)| a.1 != b.1)
+        .map(|(a, _)| &a.0)
+        .collect();
+    // The mode heads and the encoder receive L2's gradient through the residual.
+    assert!(
+        moved.iter().any(|n| n.contains("heads.modes")),
+        "moved: {moved:?}"
+    );
+    assert!(
+        moved.iter().any(|n| n.contains("encoder")),
+        "moved: {moved:?}"
+    );
+    assert_ne!(toy.log_var.double_value(&[0]), 0.0, "omega was not stepped");
+
+    // Control: an L2 that ignores the prediction leaves theta untouched.
+    let mut blind = ToyJoint::new(false);
+    let (mut m2, _) = train_once(yaml, 9, &cfg, &data, Some(&mut blind));
+    assert_eq!(initial, weights(m2.trainable().unwrap().var_store()));
+    assert_ne!(blind.log_var.double_value(&[0]), 0.0);
+}
+
+#[test]
+fn direct_gradient_of_l2_on_theta_is_nonzero() {
+    one_thread();
+    let data = small_data(4);
+    let mut m = model("{name: mlp, params: {hidden: [16]}}", 2);
+    let tm = m.trainable().unwrap();
+    tm.prepare(&data.train).unwrap();
+    let toy = ToyJoint::new(true);
+    let idx: Vec<usize> = (0..32).collect();
+    let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
+    let fwd = tm.forward(&batch, true).unwrap();
+    let l2 = toy.loss(&batch, &fwd.top_mode(), &fwd).unwrap();
+    l2.backward();
+    let total: f64 = tm
+        .var_store()
+        .trainable_variables()
+        .iter()
+        .map(|v| v.grad())
+        .filter(|g| g.defined())
+        .map(|g| g.abs().sum(Kind::Double).double_value(&[]))
+        .sum();
+    assert!(total > 0.0);
+}
+
+/// Collects nothing: the tests read the returned results.
+struct NoSink;
+impl CellSink for NoSink {
+    fn cell_done(&self, _: &CellResult, _: StepColumns) -> Result<(), RunError> {
+        Ok(())
+    }
+}
+
+const EXPERIMENT: &str = "
+seed: 3
+dataset: {name: synthetic, params: {train: 400, val: 150, test: 150, obs_len: 8, pred_len: 12}}
+model: {name: mlp, params: {hidden: [32]}}
+estimator: {name: constant}
+train: {epochs: 2, batch_size: 64, device: cpu, threads: 1}
+matrix:
+  calibrator: [none, split_cp]
+";
+
+fn metrics_of(results: &[CellResult]) -> Vec<Vec<(String, Option<f64>)>> {
+    results
+        .iter()
+        .map(|r| {
+            r.metrics
+                .0
+                .iter()
+                .map(|(k, v)| (k.clone(), *v))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+fn train_json(run: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run.join("training/000/train.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+#[test]
+fn pipeline_is_deterministic_and_reuses_the_checkpoint() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = config::parse(EXPERIMENT, "t", tmp.path()).unwrap();
+    let run = |name: &str, retrain: bool| {
+        let opts = RunOptions {
+            cache: CacheOptions {
+                dir: Some(tmp.path().join(".cache")),
+                retrain,
+            },
+            run_dir: Some(tmp.path().join(name)),
+        };
+        pipeline::run(&exp, &QUIET, &NoSink, 1, &opts).unwrap()
+    };
+    let first = run("a", false);
+    let j1 = train_json(&tmp.path().join("a"));
+    assert_eq!(j1["cached"], false);
+    assert_eq!(j1["cells"], serde_json::json!(["000", "001"]));
+    let log = std::fs::read_to_string(tmp.path().join("a/training/000/train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 3, "{log}");
+    let key = j1["key"].as_str().unwrap().to_string();
+    assert!(tmp
+        .path()
+        .join(".cache")
+        .join(&key)
+        .join("model.safetensors")
+        .exists());
+
+    // Second run: same key → cache hit, identical metrics.
+    let second = run("b", false);
+    let j2 = train_json(&tmp.path().join("b"));
+    assert_eq!(j2["cached"], true, "{j1}\n{j2}");
+    assert_eq!(j2["key"], j1["key"]);
+    assert_eq!(j2["epochs"], j1["epochs"]);
+    assert_eq!(metrics_of(&first), metrics_of(&second));
+
+    // --retrain trains again, and training is deterministic: identical metrics.
+    let third = run("c", true);
+    assert_eq!(train_json(&tmp.path().join("c"))["cached"], false);
+    assert_eq!(metrics_of(&first), metrics_of(&third));
+
+    // A different seed is a different training.
+    let exp2 = config::parse(&EXPERIMENT.replace("seed: 3", "seed: 4"), "t", tmp.path()).unwrap();
+    let opts = RunOptions {
+        cache: CacheOptions {
+            dir: Some(tmp.path().join(".cache")),
+            retrain: false,
+        },
+        run_dir: Some(tmp.path().join("d")),
+    };
+    pipeline::run(&exp2, &QUIET, &NoSink, 1, &opts).unwrap();
+    let j4 = train_json(&tmp.path().join("d"));
+    assert_eq!(j4["cached"], false);
+    assert_ne!(j4["key"], j1["key"]);
+}
+
+#[test]
+fn a_stale_checkpoint_is_rejected_not_loaded() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = small_data(5);
+    let (mut a, _) = train_once(
+        "{name: mlp, params: {hidden: [16]}}",
+        1,
+        &quick_cfg(),
+        &data,
+        None,
+    );
+    let path = tmp.path().join("m.safetensors");
+    cuqds::train::save_store(a.trainable().unwrap().var_store(), &path).unwrap();
+    // Same architecture: loads and reproduces the predictions.
+    let mut b = model("{name: mlp, params: {hidden: [16]}}", 2);
+    b.trainable().unwrap().prepare(&data.train).unwrap();
+    cuqds::train::load_store(b.trainable().unwrap().var_store(), &path).unwrap();
+    assert_eq!(
+        a.predict(&data.test).unwrap(),
+        b.predict(&data.test).unwrap()
+    );
+    // Different width: a clear error naming the tensor and both shapes.
+    let mut c = model("{name: mlp, params: {hidden: [24]}}", 2);
+    c.trainable().unwrap().prepare(&data.train).unwrap();
+    let err = cuqds::train::load_store(c.trainable().unwrap().var_store(), &path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("shape"), "{err}");
+}
+
+#[test]
+fn bad_train_settings_are_reported_together() {
+    let yaml = EXPERIMENT.replace(
+        "train: {epochs: 2, batch_size: 64, device: cpu, threads: 1}",
+        "train: {epochs: 0, optimizer: sgd, schedule: linear, grad_clip: -1, device: tpu}",
+    );
+    let err = config::parse(&yaml, "t", Path::new(".")).unwrap_err();
+    let paths: HashMap<String, String> = err
+        .0
+        .iter()
+        .map(|p| (p.path.clone(), p.message.clone()))
+        .collect();
+    for k in [
+        "train.epochs",
+        "train.optimizer",
+        "train.schedule",
+        "train.grad_clip",
+        "train.device",
+    ] {
+        assert!(paths.contains_key(k), "{k} missing from {paths:?}");
+    }
+    assert!(paths["train.optimizer"].contains("adam, adamw"));
+}
+
+/// The virtualenv's Python with PyTorch (scripts/setup.sh makes `.venv`).
+fn python() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python")
+}
+
+/// Export a small TorchScript model with the real PyTorch: an MLP over the history
+/// relative to its last point, K modes of J steps. `j_out` lets a test export a
+/// model with the wrong J.
+fn export_torchscript(path: &Path, l: usize, j_out: usize, k: usize) {
+    let script = format!(
+        r#"
+import torch
+class M(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.enc = torch.nn.Linear({l} * 2, 32)
+        self.modes = torch.nn.Linear(32, {k} * {j} * 2)
+        self.logits = torch.nn.Linear(32, {k})
+    def forward(self, history):
+        b = history.shape[0]
+        last = history[:, -1:, :]
+        h = torch.relu(self.enc((history - last).reshape(b, -1)))
+        modes = self.modes(h).reshape(b, {k}, {j}, 2) + last.unsqueeze(1)
+        return modes, self.logits(h)
+torch.manual_seed(0)
+torch.jit.script(M()).save(r"{path}")
+"#,
+        l = l,
+        j = j_out,
+        k = k,
+        path = path.display()
+    );
+    // A file, not `python -c`: torch.jit.script reads the class' source code.
+    let py = path.with_extension("py");
+    std::fs::write(&py, script).unwrap();
+    let out = std::process::Command::new(python())
+        .arg(&py)
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", python().display()));
+    assert!(
+        out.status.success(),
+        "torch.jit.script export failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn torchscript_model_runs_end_to_end_frozen_and_fine_tuned() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("user.pt");
+    export_torchscript(&file, 8, 12, 3);
+    let base = "
+seed: 1
+dataset: {name: synthetic, params: {train: 200, val: 100, test: 100, obs_len: 8, pred_len: 12}}
+model: {name: torchscript, params: {path: user.pt, modes: 3, trainable: TRAINABLE}}
+estimator: {name: constant}
+train: {epochs: 1, batch_size: 50, device: cpu, threads: 1}
+matrix:
+  calibrator: [split_cp]
+";
+    let mut mades = Vec::new();
+    for trainable in ["false", "true"] {
+        let yaml = base.replace("TRAINABLE", trainable);
+        let exp = config::parse(&yaml, "ts", tmp.path()).unwrap();
+        let opts = RunOptions {
+            cache: CacheOptions::default(),
+            run_dir: Some(tmp.path().join(format!("run-{trainable}"))),
+        };
+        let res = pipeline::run(&exp, &QUIET, &NoSink, 1, &opts).unwrap();
+        let ade = res[0].metrics.get("min_ade_1").unwrap();
+        assert!(ade.is_finite() && ade > 0.0);
+        assert!(res[0].metrics.get("cr").unwrap().is_finite());
+        let j = train_json(&tmp.path().join(format!("run-{trainable}")));
+        // Frozen: nothing to optimise, no epochs; fine-tuned: one epoch.
+        let epochs = j["epochs"].as_array().unwrap().len();
+        assert_eq!(epochs, if trainable == "true" { 1 } else { 0 });
+        mades.push(res[0].metrics.get("min_ade_6").unwrap());
+    }
+    // Fine-tuning changed the model (and hence its accuracy).
+    assert_ne!(mades[0], mades[1]);
+
+    // Frozen predictions equal the module's own output computed by a fresh load.
+    let data = small_data(1);
+    let spec = format!(
+        "{{name: torchscript, params: {{path: {}, modes: 3}}}}",
+        file.display()
+    );
+    let a = model(&spec, 0);
+    let p1 = a.predict(&data.test).unwrap();
+    assert_eq!(p1.modes_per_sample, 3);
+    let m = tch::CModule::load(&file).unwrap();
+    let idx: Vec<usize> = (0..data.test.len()).collect();
+    let batch = Batch::from_trajectories(&data.test, &idx, tch::Device::Cpu, false);
+    let out = m.forward_is(&[tch::IValue::Tensor(batch.history)]).unwrap();
+    let tch::IValue::Tuple(v) = out else {
+        panic!("not a tuple")
+    };
+    let tch::IValue::Tensor(modes) = &v[0] else {
+        panic!()
+    };
+    let direct: Vec<f64> = Vec::<f32>::try_from(modes.flatten(0, -1))
+        .unwrap()
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    assert_eq!(p1.modes, direct);
+}
+
+#[test]
+fn torchscript_shape_mismatch_names_expected_and_actual() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("wrong.pt");
+    export_torchscript(&file, 8, 10, 3); // J = 10, the data have 12
+    let spec = format!(
+        "{{name: torchscript, params: {{path: {}, modes: 3}}}}",
+        file.display()
+    );
+    let mut m = model(&spec, 0);
+    let data = small_data(1);
+    let err = m
+        .trainable()
+        .unwrap()
+        .prepare(&data.train)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("[2, 3, 10, 2]"), "{err}");
+    assert!(err.contains("[2, 3, 12, 2]"), "{err}");
+    // A missing file is a configuration error naming the key.
+    let bad: PluginSpec =
+        serde_yaml::from_str("{name: torchscript, params: {path: /nonexistent/model.pt}}").unwrap();
+    let problems = MODELS.build(&bad, &ctx("model", 0)).err().unwrap();
+    assert_eq!(problems.0[0].path, "model.params.path");
+}
+
+/// Write a predictions file (see the `predictions` plugin's schema).
+fn write_predictions(path: &Path, ids: &[u64], probs: &[Vec<f64>], modes: &[Vec<f64>]) {
+    use arrow::array::{ArrayRef, ListArray, UInt64Array};
+    use arrow::datatypes::Float64Type;
+    use std::sync::Arc;
+    let list = |rows: &[Vec<f64>]| -> ArrayRef {
+        Arc::new(ListArray::from_iter_primitive::<Float64Type, _, _>(
+            rows.iter().map(|r| Some(r.iter().map(|&v| Some(v)))),
+        ))
+    };
+    let batch = arrow::record_batch::RecordBatch::try_from_iter([
+        (
+            "sample_id",
+            Arc::new(UInt64Array::from(ids.to_vec())) as ArrayRef,
+        ),
+        ("probs", list(probs)),
+        ("modes", list(modes)),
+    ])
+    .unwrap();
+    let file = std::fs::File::create(path).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).unwrap();
+    w.write(&batch).unwrap();
+    w.close().unwrap();
+}
+
+/// Rows (ids, probs, modes) of a model's predictions on the given streams.
+fn rows_of(
+    m: &dyn BaseModel,
+    streams: &[&cuqds_contract::Trajectories],
+) -> (Vec<u64>, Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let (mut ids, mut probs, mut modes) = (Vec::new(), Vec::new(), Vec::new());
+    for s in streams {
+        let p = m.predict(s).unwrap();
+        for i in 0..s.len() {
+            ids.push(s.ids[i]);
+            probs.push(p.probs_of(i).to_vec());
+            let k = p.modes_per_sample;
+            let mut flat = Vec::new();
+            for kk in 0..k {
+                flat.extend_from_slice(p.mode(i, kk));
+            }
+            modes.push(flat);
+        }
+    }
+    (ids, probs, modes)
+}
+
+#[test]
+fn predictions_file_reproduces_the_model_it_came_from() {
+    let tmp = tempfile::tempdir().unwrap();
+    let yaml = "
+seed: 2
+dataset: {name: synthetic, params: {train: 50, val: 80, test: 120, obs_len: 8, pred_len: 12}}
+model: MODEL
+estimator: {name: constant}
+matrix:
+  calibrator: [split_cp, p_control]
+";
+    let cv = "{name: constant_velocity, params: {modes: 3, window: 2}}";
+    let data = DATASETS
+        .build(
+            &serde_yaml::from_str(
+                "{name: synthetic, params: {train: 50, val: 80, test: 120, obs_len: 8, pred_len: 12}}",
+            )
+            .unwrap(),
+            &ctx("dataset", 2),
+        )
+        .unwrap()
+        .load()
+        .unwrap();
+    let m = model(cv, 2);
+    let (ids, probs, modes) = rows_of(m.as_ref(), &[&data.val, &data.test]);
+    write_predictions(&tmp.path().join("p.parquet"), &ids, &probs, &modes);
+    let run = |model_yaml: &str| {
+        let exp = config::parse(&yaml.replace("MODEL", model_yaml), "p", tmp.path()).unwrap();
+        metrics_of(&pipeline::run(&exp, &QUIET, &NoSink, 1, &Default::default()).unwrap())
+    };
+    let direct = run(cv);
+    let from_file = run("{name: predictions, params: {path: p.parquet}}");
+    assert_eq!(direct, from_file);
+}
+
+#[test]
+fn predictions_file_errors_are_clear() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = small_data(7);
+    let m = model("{name: constant_velocity, params: {modes: 2}}", 0);
+    let (ids, probs, modes) = rows_of(m.as_ref(), &[&data.val, &data.test]);
+    let build = |name: &str| -> Result<Box<dyn BaseModel>, String> {
+        let spec: PluginSpec = serde_yaml::from_str(&format!(
+            "{{name: predictions, params: {{path: {}}}}}",
+            tmp.path().join(name).display()
+        ))
+        .unwrap();
+        MODELS
+            .build(&spec, &ctx("model", 0))
+            .map_err(|p| p.to_string())
+    };
+    let predict_both = |mut m: Box<dyn BaseModel>| -> Result<(), String> {
+        m.fit(&data.train, &data.val).map_err(|e| e.to_string())?;
+        m.predict(&data.val).map_err(|e| e.to_string())?;
+        m.predict(&data.test).map_err(|e| e.to_string())?;
+        Ok(())
+    };
+    // The complete file works.
+    write_predictions(&tmp.path().join("ok.parquet"), &ids, &probs, &modes);
+    predict_both(build("ok.parquet").unwrap()).unwrap();
+
+    // A missing test id.
+    let n = ids.len();
+    write_predictions(
+        &tmp.path().join("missing.parquet"),
+        &ids[..n - 1],
+        &probs[..n - 1],
+        &modes[..n - 1],
+    );
+    let err = predict_both(build("missing.parquet").unwrap()).unwrap_err();
+    assert!(
+        err.contains("no predictions for sample id(s)") && err.contains(&ids[n - 1].to_string()),
+        "{err}"
+    );
+
+    // An extra id (neither validation nor test).
+    let mut ids2 = ids.clone();
+    ids2.push(987_654_321);
+    let mut probs2 = probs.clone();
+    probs2.push(probs[0].clone());
+    let mut modes2 = modes.clone();
+    modes2.push(modes[0].clone());
+    write_predictions(&tmp.path().join("extra.parquet"), &ids2, &probs2, &modes2);
+    let err = predict_both(build("extra.parquet").unwrap()).unwrap_err();
+    assert!(
+        err.contains("987654321") && err.contains("neither validation nor test"),
+        "{err}"
+    );
+
+    // Wrong list length of `modes` (one step short).
+    let mut modes3 = modes.clone();
+    let short = modes3[3].len() - 2;
+    modes3[3].truncate(short);
+    write_predictions(&tmp.path().join("short.parquet"), &ids, &probs, &modes3);
+    let err = predict_both(build("short.parquet").unwrap()).unwrap_err();
+    assert!(
+        err.contains("row 3") && err.contains("expected K·J·2"),
+        "{err}"
+    );
+
+    // Wrong number of probabilities: found when the file is read (config check).
+    let mut probs4 = probs.clone();
+    probs4[5].push(0.1);
+    write_predictions(&tmp.path().join("probs.parquet"), &ids, &probs4, &modes);
+    let err = build("probs.parquet").err().unwrap();
+    assert!(
+        err.contains("model.params.path")
+            && err.contains("row 5")
+            && err.contains("expected K = 2"),
+        "{err}"
+    );
+
+    // NaN.
+    let mut modes5 = modes.clone();
+    modes5[4][0] = f64::NAN;
+    write_predictions(&tmp.path().join("nan.parquet"), &ids, &probs, &modes5);
+    let err = build("nan.parquet").err().unwrap();
+    assert!(err.contains("row 4") && err.contains("NaN"), "{err}");
+
+    // Duplicate ids.
+    let mut ids6 = ids.clone();
+    ids6[1] = ids6[0];
+    write_predictions(&tmp.path().join("dup.parquet"), &ids6, &probs, &modes);
+    let err = build("dup.parquet").err().unwrap();
+    assert!(err.contains("duplicate sample_id"), "{err}");
+}
+
+/// The parameter counts the model docs state (defaults, L = 20, J = 30).
+#[test]
+fn documented_parameter_counts() {
+    let spec: PluginSpec =
+        serde_yaml::from_str("{name: synthetic, params: {train: 20, val: 5, test: 5}}").unwrap();
+    let data = DATASETS
+        .build(&spec, &ctx("dataset", 0))
+        .unwrap()
+        .load()
+        .unwrap();
+    assert_eq!((data.train.obs_len, data.train.pred_len), (20, 30));
+    for (name, want) in [
+        ("mlp", 68_974),
+        ("linear", 15_006),
+        ("gru", 52_168),
+        ("transformer", 27_054),
+    ] {
+        let mut m = model(&format!("{{name: {name}}}"), 0);
+        assert_eq!(m.modes(), 6);
+        let tm = m.trainable().unwrap();
+        tm.prepare(&data.train).unwrap();
+        assert_eq!(
+            cuqds_contract::train::parameter_count(tm.var_store()),
+            want,
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn transformer_attends_to_real_neighbours_only() {
+    one_thread();
+    let spec: PluginSpec = serde_yaml::from_str(
+        "{name: synthetic, params: {train: 60, val: 20, test: 20, obs_len: 8, pred_len: 12, neighbours: 3}}",
+    )
+    .unwrap();
+    let data = DATASETS
+        .build(&spec, &ctx("dataset", 0))
+        .unwrap()
+        .load()
+        .unwrap();
+    let nb = data.train.neighbours.as_ref().expect("neighbours");
+    let mut m = model("{name: transformer, params: {dim: 16}}", 0);
+    let tm = m.trainable().unwrap();
+    tm.prepare(&data.train).unwrap();
+    let idx: Vec<usize> = (0..data.train.len()).collect();
+    let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
+    let out = |b: &Batch| {
+        Vec::<f32>::try_from(tm.forward(b, false).unwrap().modes.flatten(0, -1)).unwrap()
+    };
+    let with = out(&batch);
+    // Moving padded (masked) slots changes nothing; dropping all neighbours does.
+    let mask = batch.neighbour_mask.as_ref().unwrap();
+    let pad = mask
+        .logical_not()
+        .unsqueeze(-1)
+        .unsqueeze(-1)
+        .to_kind(Kind::Float);
+    let moved = Batch {
+        history: batch.history.shallow_clone(),
+        future: None,
+        neighbours: Some(batch.neighbours.as_ref().unwrap() + pad * 100.0),
+        neighbour_mask: Some(mask.shallow_clone()),
+        pred_len: batch.pred_len,
+    };
+    assert_eq!(with, out(&moved));
+    assert!(
+        nb.mask.iter().any(|&m| m),
+        "the data have no real neighbour"
+    );
+    let without = Batch {
+        history: batch.history.shallow_clone(),
+        future: None,
+        neighbours: None,
+        neighbour_mask: None,
+        pred_len: batch.pred_len,
+    };
+    assert_ne!(with, out(&without));
+}
+
+#[test]
+fn early_stopping_restores_the_best_epoch() {
+    one_thread();
+    let data = small_data(8);
+    let yaml = "{name: mlp, params: {hidden: [16]}}";
+    // No later epoch can beat the first by more than min_delta: stop after
+    // `patience` = 1 more epoch and restore epoch 1's weights.
+    let cfg = TrainConfig {
+        epochs: 5,
+        patience: 1,
+        min_delta: 1e9,
+        ..quick_cfg()
+    };
+    let (mut a, ra) = train_once(yaml, 3, &cfg, &data, None);
+    assert_eq!(ra.epochs.len(), 2);
+    assert!(ra.stopped_early);
+    assert_eq!(ra.best_epoch, 1);
+    // The same first epoch without early stopping (the schedule starts at `lr` in both).
+    let one = TrainConfig {
+        epochs: 1,
+        ..quick_cfg()
+    };
+    let (mut b, _) = train_once(yaml, 3, &one, &data, None);
+    assert_eq!(
+        weights(a.trainable().unwrap().var_store()),
+        weights(b.trainable().unwrap().var_store())
+    );
+}
