@@ -20,6 +20,7 @@ use cuqds_contract::{
 };
 use serde::{Deserialize, Serialize};
 use std::cell::RefCell;
+use cuqds_contract::train::{Batch, Forward, JointLoss};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 pub const PLUGIN: Plugin<dyn Estimator> = Plugin {
@@ -106,7 +107,7 @@ impl Default for Params {
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
 fn f64s(t: &Tensor) -> Vec<f64> {
-    Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).unwrap_or_default()
+    Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default()
 }
 
 /// softplus⁻¹(v − floor): the raw value whose positive transform is v.
@@ -292,7 +293,6 @@ fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, fl
 
 /// The learnable kernel and its inducing variables.
 pub struct GprKernel {
-    pub vs: nn::VarStore,
     raw_l1: Tensor,
     raw_l2: Tensor,
     raw_eps: Tensor,
@@ -344,7 +344,12 @@ impl GprKernel {
 pub struct Gpr {
     p: Params,
     seed: u64,
+    /// omega (raw l1, l2, sigma_eps), f64; checkpointed by the trainer in joint training.
+    vs: nn::VarStore,
     kernel: Option<GprKernel>,
+    /// Parameter values right after `prepare`: still equal at `fit` means the kernel
+    /// was not trained jointly (nor loaded from a checkpoint), so `fit` trains it.
+    initial: Option<Vec<f64>>,
     global: Option<(Vec<f64>, Vec<f64>)>,
     /// (parameter values the factor was computed for, factor).
     cache: RefCell<Option<(Vec<f64>, Tensor)>>,
@@ -355,7 +360,9 @@ impl Gpr {
         Self {
             p,
             seed,
+            vs: nn::VarStore::new(Device::Cpu),
             kernel: None,
+            initial: None,
             global: None,
             cache: RefCell::new(None),
         }
@@ -368,7 +375,35 @@ impl Gpr {
     /// Standardised flattened inputs of `data` as a `[N, L·D]` f64 tensor.
     pub fn inputs(&self, data: &Trajectories) -> Tensor {
         let x = standardise(&data.history, data.len(), data.obs_len, self.p.standardise, self.p.std_eps, self.global.as_ref());
-        Tensor::from_slice(&x).view([data.len() as i64, (data.obs_len * D) as i64])
+        Tensor::from_slice(&x)
+            .view([data.len() as i64, (data.obs_len * D) as i64])
+            .to_device(self.vs.device())
+    }
+
+    /// The same standardisation on a batch of histories `[B, L, 2]` (any float kind,
+    /// on the var store's device), as a `[B, L·D]` f64 tensor.
+    fn batch_inputs(&self, history: &Tensor) -> Tensor {
+        let h = history.to_kind(Kind::Double);
+        let b = h.size()[0];
+        let x = match self.p.standardise {
+            Standardise::None => h,
+            Standardise::PerSample => {
+                let mean = h.mean_dim(1, true, Kind::Double);
+                let std = (&h - &mean).square().mean_dim(1, true, Kind::Double).sqrt() + self.p.std_eps;
+                (h - mean) / std
+            }
+            Standardise::Global => match &self.global {
+                Some((mean, std)) => {
+                    let dev = h.device();
+                    let shape = h.size();
+                    let m = Tensor::from_slice(mean).to_device(dev).view(&shape[1..]);
+                    let s = Tensor::from_slice(std).to_device(dev).view(&shape[1..]) + self.p.std_eps;
+                    (h - m) / s
+                }
+                None => h,
+            },
+        };
+        x.reshape([b, -1])
     }
 
     /// Inducing variables, data-driven initial parameters, and the kernel's var store,
@@ -420,7 +455,7 @@ impl Gpr {
         let per = if p == 1 { (n * j) as f64 } else { n as f64 };
         let r_mean = (sq_dist(&x, &inducing) / (-2.0 * l2 * l2)).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
         let floor = self.p.param_floor;
-        let mut vs = nn::VarStore::new(Device::Cpu);
+        let mut vs = nn::VarStore::new(self.vs.device());
         let init = |vals: Vec<f64>| Tensor::from_slice(&vals);
         let raw_l1 = vs.root().var_copy(
             "raw_l1",
@@ -434,14 +469,15 @@ impl Gpr {
         // Variables are created as f32; the kernel works in f64 (converted in place, so
         // the handles above stay valid).
         vs.double();
+        self.vs = vs;
         self.kernel = Some(GprKernel {
-            vs,
             raw_l1,
             raw_l2,
             raw_eps,
-            inducing,
+            inducing: inducing.to_device(self.vs.device()),
             floor,
         });
+        self.initial = self.kernel.as_ref().map(GprKernel::values);
         self.cache.replace(None);
         Ok(())
     }
@@ -459,12 +495,15 @@ impl Gpr {
         let x = self.inputs(&sub);
         let (j, b) = (train.pred_len, self.p.fit_batch.min(n));
         let res: Vec<f64> = idx.iter().flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied()).collect();
-        let e = Tensor::from_slice(&res).view([n as i64, j as i64, D as i64]);
-        let mut opt = nn::Adam::default().build(&k.vs, self.p.fit_lr)?;
+        let e = Tensor::from_slice(&res)
+            .view([n as i64, j as i64, D as i64])
+            .to_device(self.vs.device());
+        let mut opt = nn::Adam::default().build(&self.vs, self.p.fit_lr)?;
         let mut start = 0usize;
         for _ in 0..self.p.fit_steps {
             // Sequential minibatches over the fixed subsample: deterministic.
-            let ids = Tensor::from_slice(&(0..b).map(|t| ((start + t) % n) as i64).collect::<Vec<_>>());
+            let ids = Tensor::from_slice(&(0..b).map(|t| ((start + t) % n) as i64).collect::<Vec<_>>())
+                .to_device(self.vs.device());
             start = (start + b) % n;
             let loss = k.loss(&x.index_select(0, &ids), &e.index_select(0, &ids));
             opt.backward_step(&loss);
@@ -509,8 +548,69 @@ pub fn top_mode_residuals(data: &Trajectories, preds: &Predictions) -> Vec<f64> 
     out
 }
 
+/// Residuals of a plain constant-velocity extrapolation (last displacement): the scale
+/// that initialises l1 and sigma_eps before joint training, when the base model is
+/// not trained yet.
+fn naive_residuals(train: &Trajectories) -> Vec<f64> {
+    let mut out = Vec::with_capacity(train.future.len());
+    for i in 0..train.len() {
+        let h = train.history_of(i);
+        let n = h.len();
+        let (x, y) = (h[n - 2], h[n - 1]);
+        let (vx, vy) = if n >= 4 { (x - h[n - 4], y - h[n - 3]) } else { (0.0, 0.0) };
+        for (j, p) in train.future_of(i).chunks_exact(D).enumerate() {
+            let t = (j + 1) as f64;
+            out.push(p[0] - (x + t * vx));
+            out.push(p[1] - (y + t * vy));
+        }
+    }
+    out
+}
+
+/// Joint training (SPEC §3, §5): the trainer minimises w1·L1 + w2·L2 with this L2.
+impl JointLoss for Gpr {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
+        Gpr::prepare(self, train, &naive_residuals(train))
+    }
+    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+        let k = self
+            .kernel
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("gpr: loss before prepare"))?;
+        let future = batch
+            .future
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
+        // e = y − f(x) keeps the graph of `top`: L2's gradient reaches the base model.
+        Ok(k.loss(&self.batch_inputs(&batch.history), &(future - top)))
+    }
+    fn finish(&mut self) -> PluginResult<()> {
+        self.cache.replace(None);
+        Ok(())
+    }
+}
+
 impl Estimator for Gpr {
+    fn joint(&mut self) -> Option<&mut dyn JointLoss> {
+        Some(self)
+    }
+
     fn fit(&mut self, train: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+        let trained = match (&self.kernel, &self.initial) {
+            (Some(k), Some(init)) => k.values() != *init,
+            _ => false,
+        };
+        if trained {
+            // Trained jointly with the base model (or loaded from its checkpoint).
+            self.cache.replace(None);
+            return Ok(());
+        }
         let preds = model.predict(train)?;
         let res = top_mode_residuals(train, &preds);
         self.prepare(train, &res)?;

@@ -6,4 +6,5 @@ cuqds_contract::registry!(pub static ESTIMATORS: "estimator", dyn Estimator = [
     constant,
     gpr,
     spci,
+    direct,
 ]);

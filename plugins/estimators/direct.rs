@@ -1,0 +1,257 @@
+//! `direct`: direct modelling of the uncertainty — the paper's "DM" ablation (SPEC §5).
+//!
+//! A small self-attention head over the history predicts log sigma² (one value, or one
+//! per future step with `per_step`), trained with the Gaussian negative log-likelihood
+//! of the base model's residual (the paper's "KLD loss"):
+//! L2 = mean_i Σ_{j,d} [e_ijd² / (2 sigma_ij²) + ½ log sigma_ij² + ½ log 2π].
+//!
+//! ```text
+//! history [B, L, 2] − last point, ÷ scale → Linear(2, d) + positional embedding [L, d]
+//!   → multi-head self-attention (heads) + residual → LayerNorm → mean over time [B, d]
+//!   → Linear(d, d) → ReLU → Linear(d, P) = log sigma²  (P = 1 or J)
+//! ```
+//!
+//! The head reads the history itself rather than the base model's encoding, so it
+//! works with any base model (trained jointly when the model is trainable; otherwise
+//! fitted afterwards on the fixed model's training residuals) and predicts sigma from
+//! the inputs alone at test time. At the defaults (d = 32, 4 heads, L = 20) it has
+//! 5,793 parameters.
+use cuqds_contract::train::{derive_seed, with_seed, Batch, Forward, JointLoss};
+use cuqds_contract::{
+    defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
+};
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+pub const PLUGIN: Plugin<dyn Estimator> = Plugin {
+    summary: "direct modelling (DM ablation): self-attention head predicting log sigma², Gaussian-NLL trained",
+    defaults: defaults::<Params>,
+    build: |raw, ctx| {
+        let p: Params = ctx.params(raw)?;
+        let mut c = ctx.checker();
+        c.at_least("width", p.width, 1);
+        c.at_least("heads", p.heads, 1);
+        c.require("heads", p.heads > 0 && p.width % p.heads.max(1) == 0, "a divisor of width", p.heads);
+        c.positive("fit_lr", p.fit_lr);
+        c.at_least("fit_batch", p.fit_batch, 1);
+        c.finish()?;
+        Ok(Box::new(Direct::new(p, derive_seed(ctx.seed, "estimator"))))
+    },
+};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// d, the attention width.
+    pub width: usize,
+    pub heads: usize,
+    /// One sigma per future step.
+    pub per_step: bool,
+    /// Epochs over the training residuals when not trained jointly.
+    pub fit_epochs: usize,
+    pub fit_lr: f64,
+    pub fit_batch: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            width: 32,
+            heads: 4,
+            per_step: false,
+            fit_epochs: 5,
+            fit_lr: 2e-3,
+            fit_batch: 256,
+        }
+    }
+}
+
+struct Net {
+    embed: nn::Linear,
+    pos: Tensor,
+    q: nn::Linear,
+    k: nn::Linear,
+    v: nn::Linear,
+    o: nn::Linear,
+    norm: nn::LayerNorm,
+    hidden: nn::Linear,
+    out: nn::Linear,
+    /// History scale (metres), a buffer set in `prepare`.
+    scale: Tensor,
+    heads: i64,
+}
+
+impl Net {
+    fn new(vs: &nn::Path, l: i64, p: &Params, out: i64) -> Self {
+        let d = p.width as i64;
+        Net {
+            embed: nn::linear(vs / "embed", D as i64, d, Default::default()),
+            pos: vs.randn("pos", &[l, d], 0.0, 0.1),
+            q: nn::linear(vs / "q", d, d, Default::default()),
+            k: nn::linear(vs / "k", d, d, Default::default()),
+            v: nn::linear(vs / "v", d, d, Default::default()),
+            o: nn::linear(vs / "o", d, d, Default::default()),
+            norm: nn::layer_norm(vs / "norm", vec![d], Default::default()),
+            hidden: nn::linear(vs / "hidden", d, d, Default::default()),
+            out: nn::linear(vs / "out", d, out, Default::default()),
+            scale: vs.ones_no_train("scale", &[1]),
+            heads: p.heads as i64,
+        }
+    }
+
+    /// log sigma² `[B, P]` from histories `[B, L, 2]`.
+    fn forward(&self, history: &Tensor) -> Tensor {
+        let s = history.size();
+        let (b, l) = (s[0], s[1]);
+        let last = history.narrow(1, l - 1, 1);
+        let x = self.embed.forward(&((history - last) / &self.scale)) + &self.pos;
+        let d = x.size()[2];
+        let h = self.heads;
+        let split = |t: Tensor| t.view([b, l, h, d / h]).transpose(1, 2); // [B, h, L, d/h]
+        let (q, k, v) = (split(self.q.forward(&x)), split(self.k.forward(&x)), split(self.v.forward(&x)));
+        let att = (q.matmul(&k.transpose(-2, -1)) / ((d / h) as f64).sqrt()).softmax(-1, Kind::Float);
+        let ctx = att.matmul(&v).transpose(1, 2).contiguous().view([b, l, d]);
+        let y = self.norm.forward(&(x + self.o.forward(&ctx)));
+        self.out.forward(&self.hidden.forward(&y.mean_dim(1, false, Kind::Float)).relu())
+    }
+}
+
+pub struct Direct {
+    p: Params,
+    seed: u64,
+    vs: nn::VarStore,
+    net: Option<Net>,
+    /// Parameter values right after `prepare`: unchanged means not trained jointly.
+    initial: Option<Vec<f32>>,
+}
+
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+
+fn flat(vs: &nn::VarStore) -> Vec<f32> {
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars.iter()
+        .flat_map(|(_, t)| Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
+        .collect()
+}
+
+impl Direct {
+    pub fn new(p: Params, seed: u64) -> Self {
+        Self {
+            p,
+            seed,
+            vs: nn::VarStore::new(Device::Cpu),
+            net: None,
+            initial: None,
+        }
+    }
+
+    fn build_net(&mut self, train: &Trajectories) {
+        let (l, j) = (train.obs_len as i64, train.pred_len as i64);
+        let out = if self.p.per_step { j } else { 1 };
+        self.vs = nn::VarStore::new(self.vs.device());
+        let root = self.vs.root();
+        let mut net = with_seed(self.seed, || Net::new(&root, l, &self.p, out));
+        // Scale: RMS of agent-relative history coordinates (a buffer, checkpointed).
+        let n = train.len().max(1);
+        let mut sq = 0.0;
+        for i in 0..train.len() {
+            let h = train.history_of(i);
+            let (lx, ly) = (h[h.len() - 2], h[h.len() - 1]);
+            for p in h.chunks_exact(D) {
+                sq += (p[0] - lx).powi(2) + (p[1] - ly).powi(2);
+            }
+        }
+        let rms = (sq / (n * train.obs_len * D) as f64).sqrt().max(1e-3) as f32;
+        tch::no_grad(|| net.scale.copy_(&Tensor::from_slice(&[rms]).to_device(net.scale.device())));
+        self.net = Some(net);
+        self.initial = Some(flat(&self.vs));
+    }
+
+    fn nll(log_var: &Tensor, e: &Tensor) -> Tensor {
+        // log_var [B, P] → [B, P or 1, 1] against e² [B, J, 2]
+        let lv = log_var.unsqueeze(-1);
+        let per = (e.square() / (lv.exp() * 2.0) + &lv * 0.5 + HALF_LN_2PI).sum_dim_intlist(&[1i64, 2][..], false, Kind::Float);
+        per.mean(Kind::Float)
+    }
+
+    fn log_var(&self, data: &Trajectories, idx: &[usize]) -> PluginResult<Tensor> {
+        let net = self.net.as_ref().ok_or_else(|| PluginError::runtime("direct: sigma requested before fit"))?;
+        let b = Batch::from_trajectories(data, idx, self.vs.device(), false);
+        Ok(net.forward(&b.history))
+    }
+}
+
+impl JointLoss for Direct {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
+        self.build_net(train);
+        Ok(())
+    }
+    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+        let net = self.net.as_ref().ok_or_else(|| PluginError::runtime("direct: loss before prepare"))?;
+        let future = batch.future.as_ref().ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
+        Ok(Self::nll(&net.forward(&batch.history), &(future - top)))
+    }
+}
+
+impl Estimator for Direct {
+    fn joint(&mut self) -> Option<&mut dyn JointLoss> {
+        Some(self)
+    }
+
+    fn fit(&mut self, train: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+        let trained_jointly = self.net.is_some() && self.initial.as_ref() != Some(&flat(&self.vs));
+        if trained_jointly {
+            return Ok(());
+        }
+        // Fit on the fixed base model's residuals.
+        self.build_net(train);
+        let preds = model.predict(train)?;
+        let res = super::gpr::top_mode_residuals(train, &preds);
+        let (n, j) = (train.len(), train.pred_len);
+        let e_all = Tensor::from_slice(&res.iter().map(|&v| v as f32).collect::<Vec<_>>())
+            .view([n as i64, j as i64, D as i64])
+            .to_device(self.vs.device());
+        let mut opt = nn::Adam::default().build(&self.vs, self.p.fit_lr)?;
+        let net = self.net.as_ref().expect("built above");
+        let b = self.p.fit_batch;
+        for epoch in 0..self.p.fit_epochs {
+            // A deterministic permutation per epoch.
+            let order: Vec<usize> = {
+                use rand::{seq::SliceRandom, SeedableRng};
+                let mut idx: Vec<usize> = (0..n).collect();
+                idx.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ epoch as u64));
+                idx
+            };
+            for chunk in order.chunks(b) {
+                let batch = Batch::from_trajectories(train, chunk, self.vs.device(), false);
+                let ids = Tensor::from_slice(&chunk.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(self.vs.device());
+                let loss = Self::nll(&net.forward(&batch.history), &e_all.index_select(0, &ids));
+                opt.backward_step(&loss);
+            }
+        }
+        Ok(())
+    }
+
+    fn sigma(&self, data: &Trajectories, _preds: &Predictions) -> PluginResult<Option<Sigmas>> {
+        let _g = tch::no_grad_guard();
+        let mut values = Vec::new();
+        let mut per = 1;
+        let idx: Vec<usize> = (0..data.len()).collect();
+        for chunk in idx.chunks(4096) {
+            let lv = self.log_var(data, chunk)?;
+            per = lv.size()[1] as usize;
+            // sigma = exp(log_var / 2), clamped so that it stays finite and > 0.
+            let s = (lv.to_kind(Kind::Double) * 0.5).clamp(-30.0, 30.0).exp();
+            values.extend(Vec::<f64>::try_from(s.flatten(0, -1).to_device(Device::Cpu)).map_err(PluginError::from)?);
+        }
+        Ok(Some(Sigmas { per_sample: per, values }))
+    }
+}
