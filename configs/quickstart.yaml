@@ -1,8 +1,13 @@
-# The main job: synthetic agents whose test stream drifts (observation and process
-# noise ramp up threefold, and the share of aggressive drivers grows), predicted by a
-# 6-mode constant-velocity model with a constant sigma, calibrated three ways.
-# Watch cr_q1..cr_q4: split CP's fixed threshold loses coverage as the shift grows,
-# P-control keeps adapting.
+# The main job: the whole CUQDS pipeline on built-in synthetic data.
+#
+# Synthetic agents whose test stream drifts (observation and process noise ramp up
+# threefold, and the share of aggressive drivers grows from 10 % to 40 %). An `mlp`
+# base model (6 modes) is trained jointly with the CUQDS Gaussian-process estimator
+# (L = w1·L1 + w2·L2), and — for comparison — alone with the SPCI residual-window
+# estimator. Each is calibrated four ways: not at all, split conformal, CUQDS P-control,
+# and the SPCI quantile-forest calibrator. Watch cr_q1..cr_q4: split CP's fixed
+# threshold loses coverage as the shift grows, the online calibrators keep adapting.
+# About a minute on 2 cores (a re-run reuses the cached trained models).
 name: quickstart
 seed: 7
 alpha: 0.1
@@ -16,12 +21,26 @@ dataset:
       - {kind: noise_ramp, from: 1.0, to: 3.0}
       - {kind: regime_mix, from: 0.1, to: 0.4}
 model:
-  name: constant_velocity
-  params: {modes: 6, window: 4}
-estimator: {name: constant}
+  name: mlp
+  params: {modes: 6, hidden: [128, 128]}
 score: {name: box}
+train:
+  w1: 1.0
+  w2: 1.0
+  epochs: 8
+  batch_size: 256
+  lr: 0.002
+  # One libtorch thread: on 2 cores more threads oversubscribe (results are identical).
+  threads: 1
 matrix:
+  estimator: [gpr, spci]
   calibrator:
     - {name: none}
     - {name: split_cp}
     - {name: p_control, params: {beta: 0.01}}
+    - {name: spci}
+tables:
+  - {preset: accuracy}
+  - {preset: nll_cr}
+  - {preset: uc}
+  - {preset: cp_vs_pcontrol}

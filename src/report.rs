@@ -148,10 +148,12 @@ pub struct Table {
     pub rows: Vec<Vec<String>>,
 }
 
+/// Mean and sample standard deviation; no deviation for one value or for identical
+/// values (cells that share one inference pass, e.g. accuracy across calibrators).
 fn mean_std(v: &[f64]) -> (f64, Option<f64>) {
     let n = v.len() as f64;
     let mean = v.iter().sum::<f64>() / n;
-    if v.len() < 2 || !mean.is_finite() {
+    if v.len() < 2 || !mean.is_finite() || v.iter().all(|x| *x == v[0]) {
         return (mean, None);
     }
     let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
@@ -407,7 +409,7 @@ mod tests {
             vec![vec![
                 "mlp".to_string(),
                 "0.7000 ± 0.1414".into(),
-                "0.9000 ± 0.0000".into()
+                "0.9000".into()
             ]]
         );
         assert!(t.latex().contains("\\toprule") && t.latex().contains("$\\pm$"));

@@ -839,3 +839,49 @@ fn early_stopping_restores_the_best_epoch() {
         weights(b.trainable().unwrap().var_store())
     );
 }
+
+/// Every registered estimator with a joint loss (gpr, direct, …): after `prepare`, its
+/// L2 is finite and its gradient reaches the base model's parameters through the
+/// residual, and the estimator's own parameters receive a gradient too.
+#[test]
+fn every_joint_estimator_sends_its_l2_gradient_into_the_base_model() {
+    use cuqds::plugins::ESTIMATORS;
+    one_thread();
+    let data = small_data(5);
+    let mut checked = 0;
+    for name in ESTIMATORS.names() {
+        let mut est = ESTIMATORS
+            .build(&PluginSpec::named(name), &ctx("estimator", 3))
+            .unwrap();
+        let Some(joint) = est.joint() else { continue };
+        let mut m = model("{name: mlp, params: {hidden: [16]}}", 2);
+        let tm = m.trainable().unwrap();
+        tm.prepare(&data.train).unwrap();
+        joint.prepare(&data.train).unwrap();
+        let idx: Vec<usize> = (0..64).collect();
+        let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
+        let fwd = tm.forward(&batch, true).unwrap();
+        let l2 = joint.loss(&batch, &fwd.top_mode(), &fwd).unwrap();
+        assert_eq!(l2.dim(), 0, "{name}: L2 must be a scalar");
+        assert!(l2.double_value(&[]).is_finite(), "{name}: L2 not finite");
+        l2.backward();
+        let grad = |vs: &nn::VarStore| -> f64 {
+            vs.trainable_variables()
+                .iter()
+                .map(|v| v.grad())
+                .filter(|g| g.defined())
+                .map(|g| g.abs().sum(Kind::Double).double_value(&[]))
+                .sum()
+        };
+        assert!(
+            grad(tm.var_store()) > 0.0,
+            "{name}: no gradient reached theta"
+        );
+        assert!(
+            grad(joint.var_store()) > 0.0,
+            "{name}: omega got no gradient"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 2, "gpr and direct have joint losses");
+}

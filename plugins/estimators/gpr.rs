@@ -62,7 +62,8 @@ pub enum Standardise {
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
     pub inducing: Inducing,
-    /// M, the number of inducing variables (≤ L·D for `pca`).
+    /// M, the number of inducing variables (`pca`: capped at L·D, the number of
+    /// principal components).
     pub inducing_points: usize,
     pub standardise: Standardise,
     /// Added to the std in standardisation (metres).
@@ -423,16 +424,11 @@ impl Gpr {
         let x = self.inputs(&sub);
         let m = self.p.inducing_points;
         let inducing = match self.p.inducing {
-            Inducing::Pca => {
-                if m > f {
-                    return Err(PluginError::Config(cuqds_contract::Problems::one(
-                        "estimator.params.inducing_points",
-                        format!("expected at most L·D = {f} for `inducing: pca`, got {m}"),
-                    )));
-                }
-                pca_inducing(&x, m)
-            }
+            // PCA has at most L·D components: the default (32) is capped there so that
+            // short histories (ETH/UCY: L·D = 16) work without configuration.
+            Inducing::Pca => pca_inducing(&x, m.min(f)),
             Inducing::Kmeans => {
+                let m = m.min(n);
                 let c = kmeans_inducing(&f64s(&x), f, m, self.seed, 20);
                 Tensor::from_slice(&c).view([m as i64, f as i64])
             }
