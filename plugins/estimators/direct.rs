@@ -32,7 +32,7 @@ pub const PLUGIN: Plugin<dyn Estimator> = Plugin {
         let mut c = ctx.checker();
         c.at_least("width", p.width, 1);
         c.at_least("heads", p.heads, 1);
-        c.require("heads", p.heads > 0 && p.width % p.heads.max(1) == 0, "a divisor of width", p.heads);
+        c.require("heads", p.heads > 0 && p.width.is_multiple_of(p.heads.max(1)), "a divisor of width", p.heads);
         c.positive("fit_lr", p.fit_lr);
         c.at_least("fit_batch", p.fit_batch, 1);
         c.finish()?;
