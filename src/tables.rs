@@ -8,8 +8,6 @@ pub fn fmt_metric(v: Option<f64>) -> String {
     match v {
         None => "–".into(),
         Some(x) if x.is_infinite() => if x > 0.0 { "inf" } else { "-inf" }.into(),
-        // Counts (longest miss run, recovery steps) read better without decimals.
-        Some(x) if x.fract() == 0.0 && x.abs() < 1e15 => format!("{x:.0}"),
         Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
         Some(x) => format!("{x:.4}"),
     }
