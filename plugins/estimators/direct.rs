@@ -15,7 +15,7 @@
 //! works with any base model (trained jointly when the model is trainable; otherwise
 //! fitted afterwards on the fixed model's training residuals) and predicts sigma from
 //! the inputs alone at test time. At the defaults (d = 32, 4 heads, L = 20) it has
-//! 5,793 parameters.
+//! 6,113 parameters (measured by the trainer).
 use cuqds_contract::train::{derive_seed, with_seed, Batch, Forward, JointLoss};
 use cuqds_contract::{
     defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
