@@ -145,7 +145,11 @@ impl TrainableModel for Gru {
             .expand([b * k, j, 1], false);
         let inp = Tensor::cat(&[v0k.expand([b * k, j, 2], false), time], 2);
         let (out, _) = net.decoder.seq_init(&inp, &s0); // [B·K, J, h]
-        let vel = &v0k + net.out.forward(&out); // [B·K, J, 2]
+        // at::linear (one fused addmm over the flattened [B·K·J, h] rows, as PyTorch's
+        // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
+        // add and its own backward): the bench against PyTorch measured the
+        // difference on this, the largest linear layer of the model.
+        let vel = &v0k + out.linear(&net.out.ws, net.out.bs.as_ref()); // [B·K, J, 2]
         let vel = vel.view([b, k, j, 2]);
         let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist + last.unsqueeze(1);
         Ok(Forward {
