@@ -19,7 +19,7 @@
 use super::loader::{self, Fractions, RawSample, Skips};
 use super::Frame;
 use cuqds_contract::{
-    defaults, Dataset, DatasetInfo, Plugin, PluginError, PluginResult, Problems, Splits,
+    defaults, Dataset, Plugin, PluginError, PluginResult, Problems, Splits,
     Trajectories, D,
 };
 use rayon::prelude::*;
@@ -502,24 +502,11 @@ impl Dataset for Argoverse1 {
             val.len(),
             test.len()
         );
-        Ok(Splits {
-            train,
-            val,
-            test,
-            info: DatasetInfo {
-                protocol,
-                change_points: Vec::new(),
-                skipped: skips.into_vec(),
-            },
-        })
+        Ok(skips.into_splits(train, val, test, protocol))
     }
 
     fn describe(&self) -> String {
-        format!(
-            "argoverse1 {} {}",
-            self.root.display(),
-            serde_json::to_string(&self.p).unwrap_or_default()
-        )
+        super::loader::describe("argoverse1", &self.root, &self.p)
     }
 }
 

@@ -24,7 +24,7 @@ use super::Frame;
 use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow::datatypes::DataType;
 use cuqds_contract::{
-    defaults, Dataset, DatasetInfo, Plugin, PluginError, PluginResult, Splits, D,
+    defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D,
 };
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
@@ -460,24 +460,11 @@ impl Dataset for Argoverse2 {
             val.len(),
             test.len()
         );
-        Ok(Splits {
-            train,
-            val,
-            test,
-            info: DatasetInfo {
-                protocol,
-                change_points: Vec::new(),
-                skipped: skips.into_vec(),
-            },
-        })
+        Ok(skips.into_splits(train, val, test, protocol))
     }
 
     fn describe(&self) -> String {
-        format!(
-            "argoverse2 {} {}",
-            self.root.display(),
-            serde_json::to_string(&self.p).unwrap_or_default()
-        )
+        super::loader::describe("argoverse2", &self.root, &self.p)
     }
 }
 

@@ -19,7 +19,7 @@
 use super::loader::{self, RawSample, Skips};
 use super::Frame;
 use cuqds_contract::{
-    defaults, Dataset, DatasetInfo, Plugin, PluginError, PluginResult, Splits, D,
+    defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -378,24 +378,11 @@ impl Dataset for EthUcy {
             val.len(),
             test.len()
         );
-        Ok(Splits {
-            train,
-            val,
-            test,
-            info: DatasetInfo {
-                protocol,
-                change_points: Vec::new(),
-                skipped: skips.into_vec(),
-            },
-        })
+        Ok(skips.into_splits(train, val, test, protocol))
     }
 
     fn describe(&self) -> String {
-        format!(
-            "eth_ucy {} {}",
-            self.root.display(),
-            serde_json::to_string(&self.p).unwrap_or_default()
-        )
+        super::loader::describe("eth_ucy", &self.root, &self.p)
     }
 }
 

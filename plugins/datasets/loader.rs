@@ -2,7 +2,7 @@
 //! `eth_ucy`): directory listing, number parsing with located errors, skip counters,
 //! time-ordered split rules, and assembling samples into [`Trajectories`].
 use super::Frame;
-use cuqds_contract::{Neighbours, PluginError, PluginResult, Trajectories, D};
+use cuqds_contract::{DatasetInfo, Neighbours, PluginError, PluginResult, Splits, Trajectories, D};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -39,6 +39,35 @@ impl Skips {
     pub fn into_vec(self) -> Vec<(String, usize)> {
         self.0.into_iter().collect()
     }
+    /// The splits of a file-based loader: real data have no known change points.
+    pub fn into_splits(
+        self,
+        train: Trajectories,
+        val: Trajectories,
+        test: Trajectories,
+        protocol: String,
+    ) -> Splits {
+        Splits {
+            train,
+            val,
+            test,
+            info: DatasetInfo {
+                protocol,
+                change_points: Vec::new(),
+                skipped: self.into_vec(),
+            },
+        }
+    }
+}
+
+/// `Dataset::describe` of a file-based loader: its name, root and parameters (the
+/// identity the training cache keys on).
+pub fn describe(name: &str, root: &Path, params: &impl serde::Serialize) -> String {
+    format!(
+        "{name} {} {}",
+        root.display(),
+        serde_json::to_string(params).unwrap_or_default()
+    )
 }
 
 /// Files in `dir` whose name ends with `.{ext}` (recursively if asked), sorted by path.
