@@ -1,7 +1,8 @@
 """PyTorch reference for `cargo bench --bench training` (issue 3).
 
 The same networks as plugins/models/mlp.rs and plugins/models/gru.rs (layer sizes,
-normalisation, heads) and the same training step as src/train.rs: forward,
+normalisation, heads, the constant-velocity + anchor prior of nets::Prior with
+zero-initialised output layers) and the same training step as src/train.rs: forward,
 winner-takes-all smooth-L1 on the best-FDE mode + cross-entropy on the logits,
 `loss.item()` (the trainer reads every batch loss), zero_grad, backward, global
 gradient-norm clipping at 5, AdamW (lr 1e-3, weight decay 1e-4). Every step gathers
@@ -19,6 +20,23 @@ from torch import nn
 import torch.nn.functional as F
 
 
+def cv_prior(hist, pred):
+    # nets::cv_prior: t * the mean displacement over the last 4 observed steps.
+    l = hist.shape[1]
+    w = min(4, l - 1)  # nets::CV_WINDOW
+    v = (hist[:, l - 1] - hist[:, l - 1 - w]) / w
+    t = torch.arange(1, pred + 1, dtype=torch.float32).view(1, -1, 1)
+    return v.unsqueeze(1) * t
+
+
+def zero_linear(a, b):
+    # nets::zero_init: the regression output layer starts at zero.
+    lin = nn.Linear(a, b)
+    nn.init.zeros_(lin.weight)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
 class Mlp(nn.Module):
     def __init__(self, obs, pred, modes, hidden):
         super().__init__()
@@ -28,8 +46,10 @@ class Mlp(nn.Module):
             # nets::mlp puts a ReLU after every layer, the last one included.
             layers += [nn.Linear(a, b), nn.ReLU()]
         self.encoder = nn.Sequential(*layers)
-        self.modes = nn.Linear(dims[-1], modes * pred * 2)
+        self.modes = zero_linear(dims[-1], modes * pred * 2)
         self.logits = nn.Linear(dims[-1], modes)
+        # nets::Prior's anchors (a buffer; their values do not affect the speed).
+        self.register_buffer("anchors", torch.randn(modes, pred, 2) * 0.1)
         self.k, self.j = modes, pred
 
     def forward(self, hist, hs, fs):
@@ -38,7 +58,8 @@ class Mlp(nn.Module):
         b = rel.shape[0]
         enc = self.encoder(rel.reshape(b, -1))
         modes = self.modes(enc).view(b, self.k, self.j, 2)
-        return modes * fs + last.unsqueeze(1), self.logits(enc)
+        base = cv_prior(hist, self.j) + last
+        return (modes + self.anchors) * fs + base.unsqueeze(1), self.logits(enc)
 
 
 class Gru(nn.Module):
@@ -46,30 +67,31 @@ class Gru(nn.Module):
         super().__init__()
         self.encoder = nn.GRU(4, hidden, batch_first=True)
         self.decoder = nn.GRU(3, hidden, batch_first=True)
-        self.init = nn.Linear(hidden, modes * hidden)
-        self.out = nn.Linear(hidden, 2)
+        self.init = nn.Linear(hidden, hidden)
+        self.out = zero_linear(hidden, modes * 2)
         self.logits = nn.Linear(hidden, modes)
+        self.register_buffer("anchors", torch.randn(modes, pred, 2) * 0.1)
         self.k, self.j, self.h = modes, pred, hidden
 
     def forward(self, hist, hs, fs):
         k, j, h = self.k, self.j, self.h
         last = hist[:, -1:, :]
         rel = (hist - last) / hs
-        b, l = rel.shape[0], rel.shape[1]
+        b = rel.shape[0]
         vel = rel[:, 1:] - rel[:, :-1]
         feats = torch.cat([rel, torch.cat([torch.zeros_like(rel[:, :1]), vel], 1)], 2)
         _, state = self.encoder(feats, torch.zeros(1, b, h))
         enc = state.squeeze(0)
         logits = self.logits(enc)
-        s0 = torch.tanh(self.init(enc)).view(b * k, h).unsqueeze(0)
-        w = min(4, l - 1)  # nets::CV_WINDOW
-        v0 = (rel[:, l - 1] - rel[:, l - 1 - w]) / w
-        v0k = v0.unsqueeze(1).expand(b, k, 2).reshape(b * k, 1, 2)
-        t = (torch.arange(1, j + 1, dtype=torch.float32) / j).view(1, j, 1).expand(b * k, j, 1)
-        inp = torch.cat([v0k.expand(b * k, j, 2), t], 2)
+        s0 = torch.tanh(self.init(enc)).unsqueeze(0)
+        v0 = cv_prior(rel, 1)  # [B, 1, 2]
+        t = (torch.arange(1, j + 1, dtype=torch.float32) / j).view(1, j, 1).expand(b, j, 1)
+        inp = torch.cat([v0.expand(b, j, 2), t], 2)
         out, _ = self.decoder(inp, s0)
-        v = (v0k + self.out(out)).view(b, k, j, 2)
-        return v.cumsum(2) * hs + last.unsqueeze(1), logits
+        corr = self.out(out).view(b, j, k, 2).permute(0, 2, 1, 3)
+        v = v0.unsqueeze(1) + corr
+        pos = v.cumsum(2) * hs + (self.anchors * fs).unsqueeze(0) + last.unsqueeze(1)
+        return pos, logits
 
 
 def multimodal_loss(modes, logits, fut):

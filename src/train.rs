@@ -37,7 +37,7 @@ use tch::{Device, Kind, Tensor};
 
 /// Bump when the checkpoint layout or the training loop changes meaning, so that old
 /// cache entries are not reused.
-const CACHE_FORMAT: u32 = 1;
+const CACHE_FORMAT: u32 = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {

@@ -99,7 +99,7 @@ fn train_once(
 
 const TRAINED_MODELS: &[&str] = &[
     "{name: mlp, params: {hidden: [32]}}",
-    "{name: linear}",
+    "{name: linear, params: {fine_tune: true}}",
     "{name: gru, params: {hidden: 16}}",
     "{name: transformer, params: {dim: 16}}",
 ];
@@ -731,6 +731,82 @@ fn predictions_file_errors_are_clear() {
     assert!(err.contains("duplicate sample_id"), "{err}");
 }
 
+/// Mean squared error (m², over all future coordinates) of every sample's top mode.
+fn top_mode_mse(m: &dyn BaseModel, data: &cuqds_contract::Trajectories) -> f64 {
+    let p = m.predict(data).unwrap();
+    let (k, j) = (p.modes_per_sample, data.pred_len);
+    let mut sum = 0.0;
+    for i in 0..data.len() {
+        let top = (0..k)
+            .max_by(|&a, &b| p.probs[i * k + a].total_cmp(&p.probs[i * k + b]))
+            .unwrap();
+        let pred = &p.modes[(i * k + top) * j * 2..(i * k + top + 1) * j * 2];
+        sum += pred
+            .iter()
+            .zip(data.future_of(i))
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>();
+    }
+    sum / (data.len() * j * 2) as f64
+}
+
+/// `linear` is fitted in closed form (no epochs): on noise-free straight-line
+/// motion, a linear rule of the history, it is exact; and with K = 1 no nearby
+/// linear map fits the training data better (it is the least-squares solution).
+#[test]
+fn linear_closed_form_is_the_least_squares_fit() {
+    one_thread();
+    let clean: PluginSpec = serde_yaml::from_str(
+        "{name: synthetic, params: {train: 300, val: 50, test: 50, obs_len: 8, pred_len: 12,
+          turn_rate_std: 0, accel_std: 0, turn_noise: 0, accel_noise: 0, obs_noise: 0}}",
+    )
+    .unwrap();
+    let clean = DATASETS
+        .build(&clean, &ctx("dataset", 3))
+        .unwrap()
+        .load()
+        .unwrap();
+    for yaml in [
+        "{name: linear, params: {modes: 1, ridge: 1.0e-9}}",
+        "{name: linear}",
+    ] {
+        let (m, r) = train_once(yaml, 1, &quick_cfg(), &clean, None);
+        assert!(r.epochs.is_empty(), "{yaml}: trained by gradient");
+        let mse = top_mode_mse(m.as_ref(), &clean.test);
+        assert!(mse < 1e-4, "{yaml}: mse {mse} m² on exactly linear motion");
+    }
+
+    let data = small_data(4);
+    let (mut m, _) = train_once(
+        "{name: linear, params: {modes: 1, ridge: 1.0e-9}}",
+        1,
+        &quick_cfg(),
+        &data,
+        None,
+    );
+    let best = top_mode_mse(m.as_ref(), &data.train);
+    let vs = m.trainable().unwrap().var_store();
+    let w = vs.variables()["modes.weight"].shallow_clone();
+    let saved = w.copy();
+    for eps in [1e-3, 1e-2, 1e-1] {
+        tch::no_grad(|| {
+            let noise = Tensor::randn(w.size(), (Kind::Float, w.device())) * eps;
+            w.shallow_clone().copy_(&(&saved + noise));
+        });
+        let perturbed = top_mode_mse(m.as_ref(), &data.train);
+        assert!(
+            perturbed >= best * (1.0 - 1e-6),
+            "perturbing the weights by {eps} lowered the training MSE {best} -> {perturbed}"
+        );
+    }
+    tch::no_grad(|| {
+        w.shallow_clone().copy_(&saved);
+    });
+    // A closed-form fit beats constant velocity on data with turns and accelerations.
+    let cv = model("{name: constant_velocity, params: {window: 4}}", 0);
+    assert!(best < top_mode_mse(cv.as_ref(), &data.train));
+}
+
 /// The parameter counts the model docs state (defaults, L = 20, J = 30).
 #[test]
 fn documented_parameter_counts() {
@@ -745,8 +821,8 @@ fn documented_parameter_counts() {
     for (name, want) in [
         ("mlp", 68_974),
         ("linear", 15_006),
-        ("gru", 52_168),
-        ("transformer", 27_054),
+        ("gru", 32_018),
+        ("transformer", 47_566),
     ] {
         let mut m = model(&format!("{{name: {name}}}"), 0);
         assert_eq!(m.modes(), 6);
@@ -778,8 +854,11 @@ fn transformer_attends_to_real_neighbours_only() {
     tm.prepare(&data.train).unwrap();
     let idx: Vec<usize> = (0..data.train.len()).collect();
     let batch = Batch::from_trajectories(&data.train, &idx, tch::Device::Cpu, true);
+    // The encoding, not the modes: the untrained regression heads start at zero
+    // (every mode at its prior), so the modes do not depend on the encoder yet.
     let out = |b: &Batch| {
-        Vec::<f32>::try_from(tm.forward(b, false).unwrap().modes.flatten(0, -1)).unwrap()
+        let f = tm.forward(b, false).unwrap();
+        Vec::<f32>::try_from(f.encoding.unwrap().flatten(0, -1)).unwrap()
     };
     let with = out(&batch);
     // Moving padded (masked) slots changes nothing; dropping all neighbours does.

@@ -6,20 +6,23 @@
 //! per step: [position − last point, velocity] ÷ hist_scale          [B, L, 4]
 //!   → GRU encoder (hidden h)                                 encoding [B, h]
 //!   → mode classifier Linear(h, K)                            logits  [B, K]
-//!   → per-mode initial decoder state tanh(Linear(h, K·h))     [B·K, h]
+//!   → initial decoder state tanh(Linear(h, h))                [B, h]
 //!   → GRU decoder over J steps, input [v_cv, t/J] at step t (v_cv = the mean
 //!     displacement over the last 4 observed steps), output state_t;
-//!     v_t = v_cv + Linear(h, 2)(state_t); positions = cumulative sum of v_t
-//!     × hist_scale + last point                               modes   [B, K, J, 2]
+//!     per mode k: v_kt = v_cv + Linear(h, K·2)(state_t)_k; positions = cumulative
+//!     sum of v_kt × hist_scale + anchor_k + last point        modes   [B, K, J, 2]
 //! ```
 //!
-//! The decoder is not autoregressive (its input does not depend on its own outputs)
-//! so that libtorch runs the J steps as one fused GRU call: an autoregressive
-//! decoder of 30 single-step calls was about an order of magnitude slower on the
-//! CPU. The velocities are corrections to constant velocity, so the model starts
-//! from the `constant_velocity` baseline. At the defaults (`hidden: 64`, K = 6) it
-//! has **52,168** parameters (independent of L and J).
-use super::nets::{self, Norm};
+//! One decoder run serves all K modes (they differ by their rows of the output layer
+//! and by their anchors, see `nets::Prior`): a decoder per mode ran B·K sequences and
+//! made training about K times slower for no measured gain. The decoder is not
+//! autoregressive (its input does not depend on its own outputs) so that libtorch
+//! runs the J steps as one fused GRU call: an autoregressive decoder of 30
+//! single-step calls was about an order of magnitude slower on the CPU. The
+//! velocities are corrections to constant velocity and the output layer starts at
+//! zero, so every mode starts at constant velocity plus its anchor. At the defaults
+//! (`hidden: 64`, K = 6) it has **32,018** parameters (independent of L and J).
+use super::nets::{self, Norm, Prior};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories};
 use serde::{Deserialize, Serialize};
@@ -59,6 +62,7 @@ impl Default for Params {
 
 struct Net {
     norm: Norm,
+    prior: Prior,
     encoder: nn::GRU,
     decoder: nn::GRU,
     init: nn::Linear,
@@ -102,16 +106,20 @@ impl TrainableModel for Gru {
             };
             let net = nets::seeded(self.seed, || Net {
                 norm: Norm::new(&root / "norm"),
+                prior: Prior::new(&root / "anchors", self.p.modes, train.pred_len),
                 encoder: nn::gru(&root / "encoder", 4, h, cfg),
                 decoder: nn::gru(&root / "decoder", 3, h, cfg),
-                init: nn::linear(&root / "init", h, k * h, Default::default()),
-                out: nn::linear(&root / "out", h, 2, Default::default()),
+                init: nn::linear(&root / "init", h, h, Default::default()),
+                out: nn::linear(&root / "out", h, k * 2, nets::zero_init()),
                 logits: nn::linear(&root / "logits", h, k, Default::default()),
                 pred_len: train.pred_len,
             });
             self.net = Some(net);
         }
-        self.net.as_ref().map(|n| n.norm.fit(train)).transpose()?;
+        if let Some(n) = &self.net {
+            n.norm.fit(train)?;
+            n.prior.fit(train, &n.norm, derive_seed(self.seed, "anchors"))?;
+        }
         Ok(())
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
@@ -127,31 +135,29 @@ impl TrainableModel for Gru {
         let (_, state) = net.encoder.seq_init(&feats, &nn::GRUState(zero));
         let enc = state.value().squeeze_dim(0); // [B, h]
         let logits = net.logits.forward(&enc);
-        let s0 = nn::GRUState(
-            net.init
-                .forward(&enc)
-                .tanh()
-                .view([b * k, h])
-                .unsqueeze(0),
-        );
+        let s0 = nn::GRUState(net.init.forward(&enc).tanh().unsqueeze(0));
         let j = net.pred_len as i64;
         let dev = rel.device();
         // Decoder input per step: the (scaled) constant-velocity estimate and the
         // normalised time t/J. One fused GRU call over the J steps.
-        let v0 = nets::cv_prior(&rel, 1).squeeze_dim(1); // [B, 2] scaled velocity
-        let v0k = v0.unsqueeze(1).expand([b, k, 2], false).reshape([b * k, 1, 2]);
+        let v0 = nets::cv_prior(&rel, 1); // [B, 1, 2] scaled velocity
         let time = (Tensor::arange_start(1, j + 1, (Kind::Float, dev)) / j as f64)
             .view([1, j, 1])
-            .expand([b * k, j, 1], false);
-        let inp = Tensor::cat(&[v0k.expand([b * k, j, 2], false), time], 2);
-        let (out, _) = net.decoder.seq_init(&inp, &s0); // [B·K, J, h]
-        // at::linear (one fused addmm over the flattened [B·K·J, h] rows, as PyTorch's
+            .expand([b, j, 1], false);
+        let inp = Tensor::cat(&[v0.expand([b, j, 2], false), time], 2);
+        let (out, _) = net.decoder.seq_init(&inp, &s0); // [B, J, h]
+        // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
         // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
         // add and its own backward): the bench against PyTorch measured the
         // difference on this, the largest linear layer of the model.
-        let vel = &v0k + out.linear(&net.out.ws, net.out.bs.as_ref()); // [B·K, J, 2]
-        let vel = vel.view([b, k, j, 2]);
-        let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist + last.unsqueeze(1);
+        let corr = out
+            .linear(&net.out.ws, net.out.bs.as_ref())
+            .view([b, j, k, 2])
+            .permute([0, 2, 1, 3]); // [B, K, J, 2]
+        let vel = v0.unsqueeze(1) + corr;
+        let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist
+            + net.prior.offsets(&net.norm)
+            + last.unsqueeze(1);
         Ok(Forward {
             modes: pos,
             logits,

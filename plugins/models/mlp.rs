@@ -15,7 +15,7 @@
 //! Trained by the harness' trainer with the winner-takes-all loss L1 (SPEC §3). At the
 //! defaults (`hidden: [128, 128]`, K = 6) and L = 20, J = 30 it has **68,974**
 //! parameters (5,248 + 16,512 + 46,440 + 774).
-use super::nets::{self, Heads, Norm};
+use super::nets::{self, Heads, Norm, Prior};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{
     defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D,
@@ -56,6 +56,7 @@ impl Default for Params {
 
 struct Net {
     norm: Norm,
+    prior: Prior,
     encoder: nn::Sequential,
     heads: Heads,
     obs_len: usize,
@@ -90,23 +91,27 @@ impl TrainableModel for Mlp {
             let h = *dims.last().unwrap_or(&1);
             let net = nets::seeded(self.seed, || Net {
                 norm: Norm::new(&root / "norm"),
+                prior: Prior::new(&root / "anchors", self.p.modes, j),
                 encoder: nets::mlp(&root / "encoder", &dims),
                 heads: Heads::new(&root / "heads", h, self.p.modes, j),
                 obs_len: l,
             });
             self.net = Some(net);
         }
-        self.net.as_ref().map(|n| n.norm.fit(train)).transpose()?;
+        if let Some(n) = &self.net {
+            n.norm.fit(train)?;
+            n.prior.fit(train, &n.norm, derive_seed(self.seed, "anchors"))?;
+        }
         Ok(())
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
         let net = self.net.as_ref().ok_or_else(|| nets::unprepared("mlp"))?;
         nets::check_pred_len(batch, net.heads.j, "mlp")?;
-        let (rel, last) = net.norm.input(batch);
+        let (rel, _) = net.norm.input(batch);
         let b = rel.size()[0];
         let enc = net.encoder.forward(&rel.view([b, (net.obs_len * D) as i64]));
         let (modes, logits) = net.heads.apply(&enc);
-        Ok(Forward { modes: net.norm.output(&modes, &last), logits, encoding: Some(enc) })
+        Ok(Forward { modes: net.prior.apply(&modes, batch, &net.norm), logits, encoding: Some(enc) })
     }
 }
 

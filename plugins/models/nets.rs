@@ -62,14 +62,173 @@ impl Norm {
         ((&batch.history - &last) / &self.hist, last)
     }
 
-    /// `[B, K, J, 2]` predicted futures in metres from scaled offsets.
-    ///
-    /// (Adding a constant-velocity prior here was tried: every mode then starts at
-    /// the same extrapolation, the winner-takes-all loss trains one mode at a time,
-    /// and after 8 epochs minFDE6 was worse than without the prior.)
+    /// `[B, K, J, 2]` predicted futures in metres from scaled offsets (no prior).
     pub fn output(&self, scaled: &Tensor, last: &Tensor) -> Tensor {
         scaled * &self.fut + last.unsqueeze(1)
     }
+
+    /// The two scales as f64 (history, future).
+    pub fn scales(&self) -> (f64, f64) {
+        (self.hist.double_value(&[0]), self.fut.double_value(&[0]))
+    }
+}
+
+/// The output prior of the neural models: constant velocity plus K **anchors**.
+///
+/// Each mode predicts a correction to `constant-velocity extrapolation + anchor_k`,
+/// where the anchors are the K k-means centroids of the training futures' residuals
+/// to constant velocity (in future-scale units, stored as the `*_no_train` variable
+/// `anchors.anchors` `[K, J, 2]`, so checkpoints restore them). Why: with a bare
+/// constant-velocity prior every mode starts at the same trajectory, the
+/// winner-takes-all loss then trains one mode at a time and the others stay dead
+/// (measured: minFDE6 worse than without a prior); without any prior the networks
+/// must learn the speed-proportional extrapolation themselves, which the smaller
+/// ones (`linear` trained by gradient, `transformer`) did not manage in 8 epochs.
+/// Distinct, data-supported anchors give each mode its own region from the first
+/// step (the anchor idea of MultiPath, applied to residuals of a physical prior).
+#[derive(Debug)]
+pub struct Prior {
+    pub anchors: Tensor,
+}
+
+/// Training samples used to place the anchors (an evenly strided subset beyond it).
+const ANCHOR_SAMPLES: usize = 50_000;
+
+impl Prior {
+    pub fn new(p: nn::Path, k: usize, j: usize) -> Self {
+        Self {
+            anchors: p.zeros_no_train("anchors", &[k as i64, j as i64, D as i64]),
+        }
+    }
+
+    /// Place the anchors on the training split (`norm` must be fitted already).
+    pub fn fit(&self, train: &Trajectories, norm: &Norm, seed: u64) -> PluginResult<()> {
+        let (k, j) = (self.anchors.size()[0] as usize, train.pred_len);
+        let (_, fs) = norm.scales();
+        let stride = train.len().div_ceil(ANCHOR_SAMPLES).max(1);
+        let rows: Vec<usize> = (0..train.len()).step_by(stride).collect();
+        let mut r = Vec::with_capacity(rows.len() * j * D);
+        for &i in &rows {
+            let v = cv_velocity(train.history_of(i), train.obs_len);
+            let h = train.history_of(i);
+            let last = [h[(train.obs_len - 1) * D], h[(train.obs_len - 1) * D + 1]];
+            let f = train.future_of(i);
+            for t in 0..j {
+                for c in 0..D {
+                    r.push((f[t * D + c] - last[c] - (t + 1) as f64 * v[c]) / fs);
+                }
+            }
+        }
+        let centroids = kmeans(&r, j * D, k, seed, 30);
+        let c32: Vec<f32> = centroids.iter().map(|&x| x as f32).collect();
+        tch::no_grad(|| {
+            let src = Tensor::from_slice(&c32)
+                .view([k as i64, j as i64, D as i64])
+                .to_device(self.anchors.device());
+            self.anchors.shallow_clone().copy_(&src);
+        });
+        Ok(())
+    }
+
+    /// `[B, K, J, 2]` futures in metres: `(scaled + anchors) · future_scale` plus the
+    /// constant-velocity extrapolation of the (unscaled) history plus the last point.
+    pub fn apply(&self, scaled: &Tensor, batch: &Batch, norm: &Norm) -> Tensor {
+        let j = self.anchors.size()[1] as usize;
+        let last = batch.history.select(1, -1).unsqueeze(1); // [B, 1, 2]
+        let base = cv_prior(&batch.history, j) + &last; // [B, J, 2]
+        (scaled + &self.anchors) * &norm.fut + base.unsqueeze(1)
+    }
+
+    /// `[B, K, J, 2]` anchors in metres, to add to positions built elsewhere.
+    pub fn offsets(&self, norm: &Norm) -> Tensor {
+        (&self.anchors * &norm.fut).unsqueeze(0)
+    }
+}
+
+/// The constant-velocity step (metres per step) of one flattened `[L, 2]` history, as
+/// [`cv_prior`] computes it.
+pub fn cv_velocity(h: &[f64], l: usize) -> [f64; 2] {
+    if l < 2 {
+        return [0.0, 0.0];
+    }
+    let w = (CV_WINDOW as usize).min(l - 1);
+    let (a, b) = ((l - 1) * D, (l - 1 - w) * D);
+    [(h[a] - h[b]) / w as f64, (h[a + 1] - h[b + 1]) / w as f64]
+}
+
+/// Lloyd's k-means on the rows of `x` (`[n, d]`, row-major), f64, with k-means++
+/// seeding from `seed`: `[k, d]` centroids, deterministic for the same input and
+/// seed. A cluster that empties keeps its previous centroid; with fewer distinct rows
+/// than `k` some centroids coincide. `n = 0` gives zeros.
+pub fn kmeans(x: &[f64], d: usize, k: usize, seed: u64, iters: usize) -> Vec<f64> {
+    use rand::{Rng, SeedableRng};
+    let n = x.len().checked_div(d).unwrap_or(0);
+    let mut c = vec![0.0; k * d];
+    if n == 0 || k == 0 {
+        return c;
+    }
+    let row = |i: usize| &x[i * d..(i + 1) * d];
+    let dist = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // k-means++: the first centroid uniformly, then each with probability ∝ D².
+    let first = rng.random_range(0..n);
+    c[..d].copy_from_slice(row(first));
+    let mut best: Vec<f64> = (0..n).map(|i| dist(row(i), &c[..d])).collect();
+    for m in 1..k {
+        let total: f64 = best.iter().sum();
+        let pick = if total > 0.0 {
+            let mut u = rng.random::<f64>() * total;
+            let mut pick = n - 1;
+            for (i, &b) in best.iter().enumerate() {
+                if u < b {
+                    pick = i;
+                    break;
+                }
+                u -= b;
+            }
+            pick
+        } else {
+            rng.random_range(0..n)
+        };
+        c[m * d..(m + 1) * d].copy_from_slice(row(pick));
+        for (i, b) in best.iter_mut().enumerate() {
+            *b = b.min(dist(row(i), &c[m * d..(m + 1) * d]));
+        }
+    }
+    let mut assign = vec![usize::MAX; n];
+    for _ in 0..iters {
+        let mut changed = false;
+        for (i, a) in assign.iter_mut().enumerate() {
+            let (mut bi, mut bd) = (0, f64::INFINITY);
+            for m in 0..k {
+                let dd = dist(row(i), &c[m * d..(m + 1) * d]);
+                if dd < bd {
+                    (bi, bd) = (m, dd);
+                }
+            }
+            changed |= *a != bi;
+            *a = bi;
+        }
+        if !changed {
+            break;
+        }
+        let mut sum = vec![0.0; k * d];
+        let mut cnt = vec![0usize; k];
+        for (i, &a) in assign.iter().enumerate() {
+            cnt[a] += 1;
+            for (s, v) in sum[a * d..(a + 1) * d].iter_mut().zip(row(i)) {
+                *s += v;
+            }
+        }
+        for m in 0..k {
+            if cnt[m] > 0 {
+                for t in 0..d {
+                    c[m * d + t] = sum[m * d + t] / cnt[m] as f64;
+                }
+            }
+        }
+    }
+    c
 }
 
 /// A stack of `Linear → ReLU` layers (`dims[0]` → … → `dims[n]`, ReLU after each).
@@ -102,7 +261,7 @@ impl Heads {
     pub fn new(p: nn::Path, hidden: i64, k: usize, j: usize) -> Self {
         let (k, j) = (k as i64, j as i64);
         Self {
-            modes: nn::linear(&p / "modes", hidden, k * j * D as i64, Default::default()),
+            modes: nn::linear(&p / "modes", hidden, k * j * D as i64, zero_init()),
             logits: nn::linear(&p / "logits", hidden, k, Default::default()),
             k,
             j,
@@ -116,6 +275,17 @@ impl Heads {
             self.modes.forward(h).view([b, self.k, self.j, D as i64]),
             self.logits.forward(h),
         )
+    }
+}
+
+/// A linear layer that starts at zero (weights and bias): the last layer of every
+/// regression output, so that each mode starts exactly at its prior (constant
+/// velocity + its anchor) instead of at a random offset of about one future scale.
+pub fn zero_init() -> nn::LinearConfig {
+    nn::LinearConfig {
+        ws_init: nn::Init::Const(0.0),
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
     }
 }
 
@@ -186,6 +356,37 @@ mod tests {
             .view([1, 5, 2]);
         let p = Vec::<f32>::try_from(cv_prior(&h, 2).flatten(0, -1)).unwrap();
         assert_eq!(p, vec![1.25, 0.0, 2.5, 0.0]);
+    }
+
+    #[test]
+    fn kmeans_finds_separated_clusters_deterministically() {
+        // Two tight groups around (0, 0) and (10, 10).
+        let x = [
+            0.0, 0.1, 0.1, 0.0, -0.1, 0.0, 10.0, 10.1, 10.1, 10.0, 9.9, 10.0,
+        ];
+        let c = kmeans(&x, 2, 2, 3, 20);
+        let mut cs = [(c[0], c[1]), (c[2], c[3])];
+        cs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        assert!(
+            (cs[0].0 - 0.0).abs() < 1e-9 && (cs[0].1 - 1.0 / 30.0).abs() < 1e-9,
+            "{cs:?}"
+        );
+        assert!((cs[1].0 - 10.0).abs() < 1e-9 && (cs[1].1 - 10.0 - 1.0 / 30.0).abs() < 1e-9);
+        assert_eq!(c, kmeans(&x, 2, 2, 3, 20));
+        // One cluster is the mean; no rows gives zeros.
+        let m = kmeans(&x, 2, 1, 0, 5);
+        assert!((m[0] - 5.0).abs() < 1e-9);
+        assert_eq!(kmeans(&[], 2, 3, 0, 5), vec![0.0; 6]);
+    }
+
+    #[test]
+    fn cv_velocity_matches_cv_prior() {
+        let h = [0.0, 0.0, 1.0, 0.0, 2.0, 0.5, 3.0, 0.5, 5.0, 1.0];
+        let v = cv_velocity(&h, 5);
+        let t = Tensor::from_slice(&h.map(|x| x as f32)).view([1, 5, 2]);
+        let p = Vec::<f32>::try_from(cv_prior(&t, 1).flatten(0, -1)).unwrap();
+        assert_eq!(v, [1.25, 0.25]);
+        assert_eq!(p, vec![1.25, 0.25]);
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //!   position embedding                                               [B, L, d]
 //!   → `layers` × { multi-head self-attention (`heads`) + residual + LayerNorm,
 //!                   feed-forward d → 2d → d (ReLU) + residual + LayerNorm }
-//!   → agent token = the last step's token                            [B, d]
+//!   → agent token = the last step's token + Linear(L·d, d)(all L tokens)   [B, d]
 //!   → neighbours (when the data have them): each neighbour's history relative to the
 //!     agent's last point, flattened, ÷ hist_scale → Linear(2L, d) → ReLU; the agent
 //!     token attends to [a learned "no neighbour" token, neighbours] (padding masked)
@@ -19,9 +19,9 @@
 //!
 //! The "no neighbour" token keeps the softmax defined for agents without neighbours.
 //! No dropout (training stays a deterministic function of the seed). At the defaults
-//! (`dim: 32`, `heads: 2`, `layers: 1`, K = 6) and L = 20, J = 30 it has **27,054**
+//! (`dim: 32`, `heads: 2`, `layers: 1`, K = 6) and L = 20, J = 30 it has **47,566**
 //! parameters (the neighbour branch included, used or not).
-use super::nets::{self, Heads, Norm};
+use super::nets::{self, Heads, Norm, Prior};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
 use serde::{Deserialize, Serialize};
@@ -127,9 +127,11 @@ struct Layer {
 
 struct Net {
     norm: Norm,
+    prior: Prior,
     embed: nn::Linear,
     pos: Tensor,
     layers: Vec<Layer>,
+    readout: nn::Linear,
     nb_embed: nn::Linear,
     null: Tensor,
     nb_att: Attention,
@@ -173,6 +175,7 @@ impl TrainableModel for Transformer {
                 let ln = |path: nn::Path| nn::layer_norm(path, vec![d], Default::default());
                 Net {
                     norm: Norm::new(&root / "norm"),
+                    prior: Prior::new(&root / "anchors", p.modes, train.pred_len),
                     embed: nn::linear(&root / "embed", 4, d, Default::default()),
                     pos: root.var("pos", &[l as i64, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
                     layers: (0..p.layers)
@@ -187,6 +190,7 @@ impl TrainableModel for Transformer {
                             }
                         })
                         .collect(),
+                    readout: nn::linear(&root / "readout", l as i64 * d, d, Default::default()),
                     nb_embed: nn::linear(&root / "nb_embed", (l * D) as i64, d, Default::default()),
                     null: root.var("nb_null", &[1, 1, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
                     nb_att: Attention::new(&root / "nb_att", d, h),
@@ -197,7 +201,10 @@ impl TrainableModel for Transformer {
             });
             self.net = Some(net);
         }
-        self.net.as_ref().map(|n| n.norm.fit(train)).transpose()?;
+        if let Some(n) = &self.net {
+            n.norm.fit(train)?;
+            n.prior.fit(train, &n.norm, derive_seed(self.seed, "anchors"))?;
+        }
         Ok(())
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
@@ -211,7 +218,13 @@ impl TrainableModel for Transformer {
             let ff = layer.ff2.forward(&layer.ff1.forward(&x).relu());
             x = layer.ln2.forward(&(&x + ff));
         }
-        let mut agent = x.select(1, -1).unsqueeze(1); // [B, 1, d]
+        // The agent token: the last step's token plus a learned linear readout of all
+        // L tokens. The last token alone summarises the others by one softmax average
+        // per head, a convex combination that cannot express differences between
+        // steps (accelerations, turning); measured, it stayed at the loss of the
+        // prior however wide or deep the encoder (dim 64, 2 layers included).
+        let flat = x.view([b, -1]);
+        let mut agent = (x.select(1, -1) + net.readout.forward(&flat)).unsqueeze(1); // [B, 1, d]
         let d = agent.size()[2];
         let null = net.null.expand([b, 1, d], false);
         let (keys, mask) = match (&batch.neighbours, &batch.neighbour_mask) {
@@ -233,7 +246,7 @@ impl TrainableModel for Transformer {
         let enc = agent.squeeze_dim(1);
         let (modes, logits) = net.heads.apply(&enc);
         Ok(Forward {
-            modes: net.norm.output(&modes, &last),
+            modes: net.prior.apply(&modes, batch, &net.norm),
             logits,
             encoding: Some(enc),
         })
