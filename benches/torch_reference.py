@@ -77,8 +77,8 @@ class Gru(nn.Module):
         k, j, h = self.k, self.j, self.h
         last = hist[:, -1:, :]
         rel = (hist - last) / hs
-        b = rel.shape[0]
-        vel = rel[:, 1:] - rel[:, :-1]
+        b, l = rel.shape[0], rel.shape[1]
+        vel = (rel[:, 1:] - rel[:, :-1]) * max(l - 1, 1)  # nets::velocity_gain
         feats = torch.cat([rel, torch.cat([torch.zeros_like(rel[:, :1]), vel], 1)], 2)
         _, state = self.encoder(feats, torch.zeros(1, b, h))
         enc = state.squeeze(0)
@@ -86,10 +86,10 @@ class Gru(nn.Module):
         s0 = torch.tanh(self.init(enc)).unsqueeze(0)
         v0 = cv_prior(rel, 1)  # [B, 1, 2]
         t = (torch.arange(1, j + 1, dtype=torch.float32) / j).view(1, j, 1).expand(b, j, 1)
-        inp = torch.cat([v0.expand(b, j, 2), t], 2)
+        inp = torch.cat([(v0 * max(l - 1, 1)).expand(b, j, 2), t], 2)
         out, _ = self.decoder(inp, s0)
         corr = self.out(out).view(b, j, k, 2).permute(0, 2, 1, 3)
-        v = v0.unsqueeze(1) + corr
+        v = v0.unsqueeze(1) + corr / j
         pos = v.cumsum(2) * hs + (self.anchors * fs).unsqueeze(0) + last.unsqueeze(1)
         return pos, logits
 

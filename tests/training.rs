@@ -807,6 +807,62 @@ fn linear_closed_form_is_the_least_squares_fit() {
     assert!(best < top_mode_mse(cv.as_ref(), &data.train));
 }
 
+/// Mean (minADE, minFDE) over a split at k modes, as the accuracy metrics define them.
+fn mean_min_fde(m: &dyn BaseModel, data: &cuqds_contract::Trajectories, k: usize) -> f64 {
+    let p = m.predict(data).unwrap();
+    (0..data.len())
+        .map(|i| cuqds::metrics::step_accuracy(&p, i, data.future_of(i), k).1)
+        .sum::<f64>()
+        / data.len() as f64
+}
+
+/// Issue 3's acceptance criterion as a regression guard, on a budget a test can
+/// afford (8,000 samples, 8 epochs): on synthetic agents (turn rates and
+/// accelerations that the history reveals) every learned model beats 6-mode
+/// constant velocity in minFDE6 on the held-out test split, and the closed-form
+/// `linear` also in minFDE1. (At this budget the neural models' top mode is not yet
+/// reliably better than constant velocity — their mode classifiers are still close to
+/// uniform; with the budget of configs/models.yaml they beat it at k = 1 as well, see
+/// docs/models.md.)
+#[test]
+fn learned_models_beat_constant_velocity() {
+    one_thread();
+    let spec: PluginSpec =
+        serde_yaml::from_str("{name: synthetic, params: {train: 8000, val: 300, test: 2000}}")
+            .unwrap();
+    let data = DATASETS
+        .build(&spec, &ctx("dataset", 11))
+        .unwrap()
+        .load()
+        .unwrap();
+    let cv = model(
+        "{name: constant_velocity, params: {modes: 6, window: 4}}",
+        0,
+    );
+    let base = [1, 6].map(|k| mean_min_fde(cv.as_ref(), &data.test, k));
+    let cfg = TrainConfig {
+        epochs: 8,
+        batch_size: 64,
+        lr: 2e-3,
+        ..quick_cfg()
+    };
+    for yaml in [
+        "{name: linear}",
+        "{name: mlp, params: {hidden: [64, 64]}}",
+        "{name: gru, params: {hidden: 32}}",
+        "{name: transformer, params: {dim: 16}}",
+    ] {
+        let (m, _) = train_once(yaml, 1, &cfg, &data, None);
+        let got = [1, 6].map(|k| mean_min_fde(m.as_ref(), &data.test, k));
+        eprintln!("{yaml}: minFDE1/6 {got:?} vs constant velocity {base:?}");
+        let k1 = yaml.contains("linear");
+        assert!(
+            got[1] < base[1] && (!k1 || got[0] < base[0]),
+            "{yaml}: minFDE1/6 {got:?} vs constant velocity {base:?}"
+        );
+    }
+}
+
 /// The parameter counts the model docs state (defaults, L = 20, J = 30).
 #[test]
 fn documented_parameter_counts() {

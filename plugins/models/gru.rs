@@ -3,11 +3,11 @@
 //! no graph, no CVAE latent, no dynamics integration beyond a velocity recurrence).
 //!
 //! ```text
-//! per step: [position − last point, velocity] ÷ hist_scale          [B, L, 4]
+//! per step: [position − last point, velocity·(L−1)] ÷ hist_scale   [B, L, 4]
 //!   → GRU encoder (hidden h)                                 encoding [B, h]
 //!   → mode classifier Linear(h, K)                            logits  [B, K]
 //!   → initial decoder state tanh(Linear(h, h))                [B, h]
-//!   → GRU decoder over J steps, input [v_cv, t/J] at step t (v_cv = the mean
+//!   → GRU decoder over J steps, input [v_cv·(L−1), t/J] at step t (v_cv = the mean
 //!     displacement over the last 4 observed steps), output state_t;
 //!     per mode k: v_kt = v_cv + Linear(h, K·2)(state_t)_k; positions = cumulative
 //!     sum of v_kt × hist_scale + anchor_k + last point        modes   [B, K, J, 2]
@@ -144,7 +144,8 @@ impl TrainableModel for Gru {
         let time = (Tensor::arange_start(1, j + 1, (Kind::Float, dev)) / j as f64)
             .view([1, j, 1])
             .expand([b, j, 1], false);
-        let inp = Tensor::cat(&[v0.expand([b, j, 2], false), time], 2);
+        let gain = nets::velocity_gain(rel.size()[1]);
+        let inp = Tensor::cat(&[(&v0 * gain).expand([b, j, 2], false), time], 2);
         let (out, _) = net.decoder.seq_init(&inp, &s0); // [B, J, h]
         // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
         // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
@@ -154,7 +155,11 @@ impl TrainableModel for Gru {
             .linear(&net.out.ws, net.out.bs.as_ref())
             .view([b, j, k, 2])
             .permute([0, 2, 1, 3]); // [B, K, J, 2]
-        let vel = v0.unsqueeze(1) + corr;
+        // The corrections are integrated over J steps, so a unit of output moves the
+        // final point J times further than a position head's would; dividing by J
+        // gives Adam's absolute step the same reach as in the other models (without
+        // it training diverged after two epochs at lr 0.002).
+        let vel = v0.unsqueeze(1) + corr / j as f64;
         let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist
             + net.prior.offsets(&net.norm)
             + last.unsqueeze(1);

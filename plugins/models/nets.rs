@@ -314,12 +314,23 @@ pub fn check_pred_len(batch: &Batch, j: i64, model: &str) -> PluginResult<()> {
 }
 
 /// `[B, L, 4]`: scaled positions relative to the last point and scaled velocities
-/// (the first step's velocity is zero), a per-step input for sequence encoders.
+/// × [`velocity_gain`] (the first step's velocity is zero), a per-step input for
+/// sequence encoders.
 pub fn step_features(rel: &Tensor) -> Tensor {
     let l = rel.size()[1];
-    let vel = rel.narrow(1, 1, l - 1) - rel.narrow(1, 0, l - 1);
+    let vel = (rel.narrow(1, 1, l - 1) - rel.narrow(1, 0, l - 1)) * velocity_gain(l);
     let first = Tensor::zeros_like(&rel.narrow(1, 0, 1));
     Tensor::cat(&[rel.shallow_clone(), Tensor::cat(&[first, vel], 1)], 2).to_kind(Kind::Float)
+}
+
+/// L − 1: a per-step displacement times this is the distance the velocity covers over
+/// the whole history, of the same order as the scaled positions (RMS ≈ 1). Why: the
+/// raw per-step velocity is about 1/L of the position scale, the gates and tanh of
+/// a GRU (and the attention logits) then start out ignoring it, and Adam, whose steps
+/// are about `lr` in absolute size, needs thousands of steps to grow the weights:
+/// measured, `gru` needed 30 epochs to beat constant velocity without the gain.
+pub fn velocity_gain(obs_len: i64) -> f64 {
+    (obs_len - 1).max(1) as f64
 }
 
 /// Observed steps averaged for the constant-velocity prior (as `constant_velocity`'s

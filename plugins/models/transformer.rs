@@ -4,7 +4,7 @@
 //! no rotation-invariant embedding, no global interaction module).
 //!
 //! ```text
-//! per step: [position − last point, velocity] ÷ hist_scale → Linear(4, d) + learned
+//! per step: [position − last point, velocity·(L−1)] ÷ hist_scale → Linear(4, d) + learned
 //!   position embedding                                               [B, L, d]
 //!   → `layers` × { multi-head self-attention (`heads`) + residual + LayerNorm,
 //!                   feed-forward d → 2d → d (ReLU) + residual + LayerNorm }
