@@ -27,16 +27,20 @@ fn ctx(path: &str, seed: u64) -> BuildCtx<'static> {
     }
 }
 
-fn small_data(seed: u64) -> Splits {
-    let spec: PluginSpec = serde_yaml::from_str(
-        "{name: synthetic, params: {train: 300, val: 100, test: 100, obs_len: 8, pred_len: 12}}",
-    )
-    .unwrap();
+fn load_data(yaml: &str, seed: u64) -> Splits {
+    let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
     DATASETS
         .build(&spec, &ctx("dataset", seed))
         .unwrap()
         .load()
         .unwrap()
+}
+
+fn small_data(seed: u64) -> Splits {
+    load_data(
+        "{name: synthetic, params: {train: 300, val: 100, test: 100, obs_len: 8, pred_len: 12}}",
+        seed,
+    )
 }
 
 fn model(yaml: &str, seed: u64) -> Box<dyn BaseModel> {
@@ -756,16 +760,11 @@ fn top_mode_mse(m: &dyn BaseModel, data: &cuqds_contract::Trajectories) -> f64 {
 #[test]
 fn linear_closed_form_is_the_least_squares_fit() {
     one_thread();
-    let clean: PluginSpec = serde_yaml::from_str(
+    let clean = load_data(
         "{name: synthetic, params: {train: 300, val: 50, test: 50, obs_len: 8, pred_len: 12,
           turn_rate_std: 0, accel_std: 0, turn_noise: 0, accel_noise: 0, obs_noise: 0}}",
-    )
-    .unwrap();
-    let clean = DATASETS
-        .build(&clean, &ctx("dataset", 3))
-        .unwrap()
-        .load()
-        .unwrap();
+        3,
+    );
     for yaml in [
         "{name: linear, params: {modes: 1, ridge: 1.0e-9}}",
         "{name: linear}",
@@ -827,14 +826,10 @@ fn mean_min_fde(m: &dyn BaseModel, data: &cuqds_contract::Trajectories, k: usize
 #[test]
 fn learned_models_beat_constant_velocity() {
     one_thread();
-    let spec: PluginSpec =
-        serde_yaml::from_str("{name: synthetic, params: {train: 8000, val: 300, test: 2000}}")
-            .unwrap();
-    let data = DATASETS
-        .build(&spec, &ctx("dataset", 11))
-        .unwrap()
-        .load()
-        .unwrap();
+    let data = load_data(
+        "{name: synthetic, params: {train: 8000, val: 300, test: 2000}}",
+        11,
+    );
     let cv = model(
         "{name: constant_velocity, params: {modes: 6, window: 4}}",
         0,
