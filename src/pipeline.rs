@@ -389,10 +389,20 @@ fn run_group(
             tag: &tag,
         };
         let report = trainer.run(tm, est.joint(), &splits.train, &splits.val)?;
-        if !report.cached {
+        if !report.cached && report.epochs.is_empty() {
             progress.note(format!(
-                "{tag} trained {} ({} parameters) in {:.1}s, {:.0} samples/s",
-                cfg.model.name, report.model_parameters, report.seconds, report.samples_per_second
+                "{tag} {} needs no gradient training (frozen or fitted in closed form; \
+                 prepared in {:.1}s)",
+                cfg.model.name, report.prepare_seconds
+            ));
+        } else if !report.cached {
+            progress.note(format!(
+                "{tag} trained {} ({} model + {} estimator parameters) in {:.1}s, {:.0} samples/s",
+                cfg.model.name,
+                report.model_parameters,
+                report.estimator_parameters,
+                report.seconds,
+                report.samples_per_second
             ));
         }
         if let Some(dir) = &opts.run_dir {

@@ -109,10 +109,15 @@ pub struct TrainReport {
     pub best_epoch: usize,
     pub stopped_early: bool,
     pub device: String,
+    /// Parameters stepped by the optimiser (0 for a frozen or closed-form model).
     pub model_parameters: usize,
     pub estimator_parameters: usize,
     pub samples_per_second: f64,
+    /// Seconds of gradient training (0 without epochs).
     pub seconds: f64,
+    /// Seconds of `TrainableModel::prepare` (normalisation, anchors, a closed-form
+    /// fit), measured in this process, cached checkpoint or not.
+    pub prepare_seconds: f64,
 }
 
 /// The checkpoint cache of a run directory: `<out>/../.cache` (for the default
@@ -410,7 +415,9 @@ impl Trainer<'_> {
         }
         let device = resolve_device(&cfg.device)?;
         model.to_device(device)?;
+        let t_prepare = Instant::now();
         model.prepare(train)?;
+        let prepare_seconds = t_prepare.elapsed().as_secs_f64();
         // The hook is prepared (and finished) even with w2 = 0, so that state its
         // estimator derives in `prepare` exists; L2 only takes part with w2 > 0.
         if let Some(j) = joint.as_deref_mut() {
@@ -452,6 +459,7 @@ impl Trainer<'_> {
                     }
                     report.model_parameters = model_parameters;
                     report.estimator_parameters = estimator_parameters;
+                    report.prepare_seconds = prepare_seconds;
                     self.progress.note(format!(
                         "{} reusing the cached checkpoint {}",
                         self.tag,
@@ -486,6 +494,7 @@ impl Trainer<'_> {
             model_parameters,
             estimator_parameters,
             seconds,
+            prepare_seconds,
         };
         if let (Some(dir), true) = (&entry, cfg.cache) {
             self.save_cached(dir, &key_json, &report, model, joint.as_deref())?;
@@ -681,6 +690,7 @@ impl Trainer<'_> {
             estimator_parameters: 0,
             samples_per_second: v["samples_per_second"].as_f64().unwrap_or(f64::NAN),
             seconds: v["seconds"].as_f64().unwrap_or(f64::NAN),
+            prepare_seconds: 0.0,
         }))
     }
 }

@@ -222,22 +222,30 @@ fn design(train: &Trajectories, norm: &Norm) -> (Tensor, Tensor) {
     )
 }
 
-/// Weighted ridge regression of `y` on `x` (weights `w` `[n]`, f64):
-/// `([d, p]` slope, `[p]` intercept), the intercept unpenalised.
-fn ridge(x: &Tensor, y: &Tensor, w: &Tensor, lambda: f64) -> Res<(Tensor, Tensor)> {
-    let total = w.sum(Kind::Double).double_value(&[]);
-    let wc = w.unsqueeze(1);
-    let xm = (x * &wc).sum_dim_intlist(0, false, Kind::Double) / total;
-    let ym = (y * &wc).sum_dim_intlist(0, false, Kind::Double) / total;
-    let xc = (x - &xm) * wc.sqrt();
-    let yc = (y - &ym) * wc.sqrt();
+/// Ridge regression of `y` on `x` (f64): `([d, p]` slope, `[p]` intercept), the
+/// intercept unpenalised (centred data).
+fn ridge(x: &Tensor, y: &Tensor, lambda: f64) -> Res<(Tensor, Tensor)> {
+    let n = x.size()[0] as f64;
+    let xm = x.mean_dim(0, false, Kind::Double);
+    let ym = y.mean_dim(0, false, Kind::Double);
+    let xc = x - &xm;
+    let yc = y - &ym;
+    let xt = xc.transpose(0, 1);
     let d = x.size()[1];
-    let a = xc.transpose(0, 1).matmul(&xc) / total
-        + Tensor::eye(d, (Kind::Double, x.device())) * lambda;
-    let b = xc.transpose(0, 1).matmul(&yc) / total;
+    let a = xt.matmul(&xc) / n + Tensor::eye(d, (Kind::Double, x.device())) * lambda;
+    let b = xt.matmul(&yc) / n;
     let slope = solve_spd(&a, &b)?;
     let intercept = ym - xm.unsqueeze(0).matmul(&slope).squeeze_dim(0);
     Ok((slope, intercept))
+}
+
+/// Row indices per mode of an assignment.
+fn members(assign: &[i64], k: usize) -> Vec<Vec<i64>> {
+    let mut out = vec![Vec::new(); k];
+    for (i, &a) in assign.iter().enumerate() {
+        out[a as usize].push(i as i64);
+    }
+    out
 }
 
 /// `A⁻¹ B` for a symmetric positive definite `A` (Cholesky, f64).
@@ -261,13 +269,14 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
     let (x, y) = design(train, norm);
     let (n, dx, dy) = (x.size()[0], x.size()[1], y.size()[1]);
     let k = p.modes as i64;
-    let ones = Tensor::ones([n], (Kind::Double, x.device()));
-    let (w0, b0) = ridge(&x, &y, &ones, p.ridge)?;
+    let (w0, b0) = ridge(&x, &y, p.ridge)?;
     let mut slopes: Vec<Tensor> = (0..p.modes).map(|_| w0.shallow_clone()).collect();
     let mut icepts: Vec<Tensor> = (0..p.modes).map(|_| b0.shallow_clone()).collect();
     let mut assign: Vec<i64> = vec![0; n as usize];
     if k > 1 {
-        let resid = &y - x.matmul(&w0) - &b0;
+        // The k-means start only needs the residuals' shape: a strided subset.
+        let sub = Tensor::from_slice(&nets::strided_rows(n as usize, nets::KMEANS_SAMPLES));
+        let resid = y.index_select(0, &sub) - x.index_select(0, &sub).matmul(&w0) - &b0;
         let r = Vec::<f64>::try_from(resid.flatten(0, -1)).map_err(tch_err)?;
         let c = nets::kmeans(&r, dy as usize, p.modes, seed, 30);
         let ct = Tensor::from_slice(&c).view([k, dy]);
@@ -276,12 +285,12 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
         }
         assign = winners(&x, &y, &slopes, &icepts)?;
         for _ in 0..p.iterations {
-            let a = Tensor::from_slice(&assign);
-            for m in 0..p.modes {
-                let wm = a.eq(m as i64).to_kind(Kind::Double);
+            for (m, rows) in members(&assign, p.modes).into_iter().enumerate() {
                 // A mode without samples keeps its map (it may win samples back).
-                if wm.sum(Kind::Double).double_value(&[]) > 0.0 {
-                    (slopes[m], icepts[m]) = ridge(&x, &y, &wm, p.ridge)?;
+                if !rows.is_empty() {
+                    let rows = Tensor::from_slice(&rows);
+                    (slopes[m], icepts[m]) =
+                        ridge(&x.index_select(0, &rows), &y.index_select(0, &rows), p.ridge)?;
                 }
             }
             let next = winners(&x, &y, &slopes, &icepts)?;

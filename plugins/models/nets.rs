@@ -91,8 +91,16 @@ pub struct Prior {
     pub anchors: Tensor,
 }
 
-/// Training samples used to place the anchors (an evenly strided subset beyond it).
-const ANCHOR_SAMPLES: usize = 50_000;
+/// Samples k-means runs on (anchors, `linear`'s start): an evenly strided subset of
+/// larger training splits, since centroids of 50,000 samples are as good a start
+/// as those of all of them and k-means is O(n·K·dims) per round.
+pub const KMEANS_SAMPLES: usize = 50_000;
+
+/// `0, s, 2s, …` below `n`, with the smallest stride s that keeps at most `cap` rows.
+pub fn strided_rows(n: usize, cap: usize) -> Vec<i64> {
+    let stride = n.div_ceil(cap.max(1)).max(1);
+    (0..n).step_by(stride).map(|i| i as i64).collect()
+}
 
 impl Prior {
     pub fn new(p: nn::Path, k: usize, j: usize) -> Self {
@@ -105,10 +113,9 @@ impl Prior {
     pub fn fit(&self, train: &Trajectories, norm: &Norm, seed: u64) -> PluginResult<()> {
         let (k, j) = (self.anchors.size()[0] as usize, train.pred_len);
         let (_, fs) = norm.scales();
-        let stride = train.len().div_ceil(ANCHOR_SAMPLES).max(1);
-        let rows: Vec<usize> = (0..train.len()).step_by(stride).collect();
+        let rows = strided_rows(train.len(), KMEANS_SAMPLES);
         let mut r = Vec::with_capacity(rows.len() * j * D);
-        for &i in &rows {
+        for i in rows.into_iter().map(|i| i as usize) {
             let v = cv_velocity(train.history_of(i), train.obs_len);
             let h = train.history_of(i);
             let last = [h[(train.obs_len - 1) * D], h[(train.obs_len - 1) * D + 1]];
