@@ -7,8 +7,9 @@
 //! ```text
 //! history [B, L, 2] − last point, ÷ hist_scale → flatten [B, 2L]
 //!   → Linear(2L, h) → ReLU → … (one per entry of `hidden`)          encoding [B, h]
-//!   → K regression heads Linear(h, J·2) each (one [K·J·2, h] matrix) → × future_scale
-//!     + last point                                                    modes [B, K, J, 2]
+//!   → K regression heads Linear(h, J·2) each (one [K·J·2, h] matrix, starting at
+//!     zero) → (+ anchor_k) × future_scale + constant-velocity extrapolation
+//!     + last point (`nets::Prior`)                                    modes [B, K, J, 2]
 //!   → mode classifier Linear(h, K)                                    logits [B, K]
 //! ```
 //!

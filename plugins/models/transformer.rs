@@ -13,7 +13,8 @@
 //!     agent's last point, flattened, ÷ hist_scale → Linear(2L, d) → ReLU; the agent
 //!     token attends to [a learned "no neighbour" token, neighbours] (padding masked)
 //!     + residual + LayerNorm                                  encoding [B, d]
-//!   → K regression heads Linear(d, J·2) × future_scale + last point  modes  [B, K, J, 2]
+//!   → K regression heads Linear(d, J·2) (starting at zero), + anchor_k, × future_scale
+//!     + constant-velocity extrapolation + last point (`nets::Prior`) modes [B, K, J, 2]
 //!   → mode classifier Linear(d, K)                                   logits [B, K]
 //! ```
 //!
