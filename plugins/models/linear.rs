@@ -48,7 +48,6 @@ pub const PLUGIN: Plugin<dyn BaseModel> = Plugin {
         let mut c = ctx.checker();
         c.at_least("modes", p.modes, 1);
         c.non_negative("ridge", p.ridge);
-        c.at_least("iterations", p.iterations, 0);
         c.finish()?;
         Ok(Box::new(Linear::new(p, derive_seed(ctx.seed, "model"))))
     },
