@@ -22,7 +22,7 @@
 //! velocities are corrections to constant velocity and the output layer starts at
 //! zero, so every mode starts at constant velocity plus its anchor. At the defaults
 //! (`hidden: 64`, K = 6) it has **32,018** parameters (independent of L and J).
-use super::nets::{self, Norm, Prior};
+use super::nets::{self, Core, Norm, Prior};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories};
 use serde::{Deserialize, Serialize};
@@ -73,38 +73,29 @@ struct Net {
 
 pub struct Gru {
     p: Params,
-    seed: u64,
-    vs: nn::VarStore,
-    net: Option<Net>,
+    core: Core<Net>,
 }
 
 impl Gru {
     pub fn new(p: Params, seed: u64) -> Self {
         Self {
             p,
-            seed,
-            vs: nn::VarStore::new(tch::Device::Cpu),
-            net: None,
+            core: Core::new("gru", seed),
         }
     }
 }
 
 impl TrainableModel for Gru {
-    fn var_store(&self) -> &nn::VarStore {
-        &self.vs
-    }
-    fn var_store_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.vs
-    }
+    nets::core_var_store!();
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        if self.net.is_none() {
-            let root = self.vs.root();
+        let seed = self.core.seed();
+        let net = self.core.build_once(|root| {
             let (h, k) = (self.p.hidden as i64, self.p.modes as i64);
             let cfg = nn::RNNConfig {
                 batch_first: true,
                 ..Default::default()
             };
-            let net = nets::seeded(self.seed, || Net {
+            Net {
                 norm: Norm::new(&root / "norm"),
                 prior: Prior::new(&root / "anchors", self.p.modes, train.pred_len),
                 encoder: nn::gru(&root / "encoder", 4, h, cfg),
@@ -113,17 +104,12 @@ impl TrainableModel for Gru {
                 out: nn::linear(&root / "out", h, k * 2, nets::zero_init()),
                 logits: nn::linear(&root / "logits", h, k, Default::default()),
                 pred_len: train.pred_len,
-            });
-            self.net = Some(net);
-        }
-        if let Some(n) = &self.net {
-            n.norm.fit(train)?;
-            n.prior.fit(train, &n.norm, derive_seed(self.seed, "anchors"))?;
-        }
-        Ok(())
+            }
+        });
+        nets::fit_scales_and_anchors(&net.norm, &net.prior, train, seed)
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("gru"))?;
+        let net = self.core.net()?;
         nets::check_pred_len(batch, net.pred_len as i64, "gru")?;
         let (h, k) = (self.p.hidden as i64, self.p.modes as i64);
         let (rel, last) = net.norm.input(batch);

@@ -31,7 +31,7 @@
 //! with L1 + `ridge · ΣW²` (and the estimator's joint loss); by default the model is
 //! frozen after the fit and only a joint estimator loss is trained. At the defaults
 //! (K = 6) and L = 20, J = 30 it has **15,006** parameters.
-use super::nets::{self, Norm};
+use super::nets::{self, Core, Norm};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
 use serde::{Deserialize, Serialize};
@@ -88,55 +88,43 @@ struct Net {
 
 pub struct Linear {
     p: Params,
-    seed: u64,
-    vs: nn::VarStore,
-    net: Option<Net>,
+    core: Core<Net>,
 }
 
 impl Linear {
     pub fn new(p: Params, seed: u64) -> Self {
         Self {
             p,
-            seed,
-            vs: nn::VarStore::new(tch::Device::Cpu),
-            net: None,
+            core: Core::new("linear", seed),
         }
     }
 }
 
 impl TrainableModel for Linear {
-    fn var_store(&self) -> &nn::VarStore {
-        &self.vs
-    }
-    fn var_store_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.vs
-    }
+    nets::core_var_store!();
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        if self.net.is_none() {
-            let root = self.vs.root();
+        let seed = self.core.seed();
+        let net = self.core.build_once(|root| {
             let (l, j, k) = (train.obs_len, train.pred_len, self.p.modes as i64);
             let inp = (l * D) as i64;
-            let net = nets::seeded(self.seed, || Net {
+            Net {
                 norm: Norm::new(&root / "norm"),
                 modes: nn::linear(&root / "modes", inp, k * (j * D) as i64, Default::default()),
                 logits: nn::linear(&root / "logits", inp, k, Default::default()),
                 obs_len: l,
                 pred_len: j,
-            });
-            self.net = Some(net);
-        }
-        if let Some(net) = &self.net {
-            net.norm.fit(train)?;
-            let fit = closed_form(train, &net.norm, &self.p, derive_seed(self.seed, "kmeans"))?;
-            fit.store(net);
-        }
+            }
+        });
+        net.norm.fit(train)?;
+        let fit = closed_form(train, &net.norm, &self.p, derive_seed(seed, "kmeans"))?;
+        fit.store(net);
         Ok(())
     }
     fn trains(&self) -> bool {
         self.p.fine_tune
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("linear"))?;
+        let net = self.core.net()?;
         nets::check_pred_len(batch, net.pred_len as i64, "linear")?;
         let (rel, last) = net.norm.input(batch);
         let b = rel.size()[0];
@@ -153,7 +141,7 @@ impl TrainableModel for Linear {
         })
     }
     fn loss(&self, batch: &Batch, fwd: &Forward) -> PluginResult<Tensor> {
-        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("linear"))?;
+        let net = self.core.net()?;
         let future = batch
             .future
             .as_ref()

@@ -16,7 +16,7 @@
 //! Trained by the harness' trainer with the winner-takes-all loss L1 (SPEC §3). At the
 //! defaults (`hidden: [128, 128]`, K = 6) and L = 20, J = 30 it has **68,974**
 //! parameters (5,248 + 16,512 + 46,440 + 774).
-use super::nets::{self, Heads, Norm, Prior};
+use super::nets::{self, Core, Heads, Norm, Prior};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{
     defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D,
@@ -65,48 +65,39 @@ struct Net {
 
 pub struct Mlp {
     p: Params,
-    seed: u64,
-    vs: nn::VarStore,
-    net: Option<Net>,
+    core: Core<Net>,
 }
 
 impl Mlp {
     pub fn new(p: Params, seed: u64) -> Self {
-        Self { p, seed, vs: nn::VarStore::new(tch::Device::Cpu), net: None }
+        Self {
+            p,
+            core: Core::new("mlp", seed),
+        }
     }
 }
 
 impl TrainableModel for Mlp {
-    fn var_store(&self) -> &nn::VarStore {
-        &self.vs
-    }
-    fn var_store_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.vs
-    }
+    nets::core_var_store!();
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        if self.net.is_none() {
-            let root = self.vs.root();
+        let seed = self.core.seed();
+        let net = self.core.build_once(|root| {
             let (l, j) = (train.obs_len, train.pred_len);
             let mut dims = vec![(l * D) as i64];
             dims.extend(self.p.hidden.iter().map(|&w| w as i64));
             let h = *dims.last().unwrap_or(&1);
-            let net = nets::seeded(self.seed, || Net {
+            Net {
                 norm: Norm::new(&root / "norm"),
                 prior: Prior::new(&root / "anchors", self.p.modes, j),
                 encoder: nets::mlp(&root / "encoder", &dims),
                 heads: Heads::new(&root / "heads", h, self.p.modes, j),
                 obs_len: l,
-            });
-            self.net = Some(net);
-        }
-        if let Some(n) = &self.net {
-            n.norm.fit(train)?;
-            n.prior.fit(train, &n.norm, derive_seed(self.seed, "anchors"))?;
-        }
-        Ok(())
+            }
+        });
+        nets::fit_scales_and_anchors(&net.norm, &net.prior, train, seed)
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("mlp"))?;
+        let net = self.core.net()?;
         nets::check_pred_len(batch, net.heads.j, "mlp")?;
         let (rel, _) = net.norm.input(batch);
         let b = rel.size()[0];

@@ -238,6 +238,72 @@ pub fn kmeans(x: &[f64], d: usize, k: usize, seed: u64, iters: usize) -> Vec<f64
     c
 }
 
+/// What every gradient-trained model keeps besides its hyper-parameters: the var
+/// store, the seed of its initialisation, and its layers once `prepare` has seen the
+/// data (L and J are only known then). [`core_var_store!`] implements
+/// `TrainableModel::var_store{,_mut}` from a field `core`.
+pub struct Core<N> {
+    pub vs: nn::VarStore,
+    seed: u64,
+    name: &'static str,
+    net: Option<N>,
+}
+
+impl<N> Core<N> {
+    /// `name` is the model's YAML name (for errors).
+    pub fn new(name: &'static str, seed: u64) -> Self {
+        Self {
+            vs: nn::VarStore::new(tch::Device::Cpu),
+            seed,
+            name,
+            net: None,
+        }
+    }
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+    /// The layers; built by `build(root of the var store)` inside [`seeded`] on the
+    /// first call, returned as they are afterwards.
+    pub fn build_once(&mut self, build: impl FnOnce(nn::Path) -> N) -> &N {
+        let Self { vs, seed, net, .. } = self;
+        net.get_or_insert_with(|| seeded(*seed, || build(vs.root())))
+    }
+    /// The layers, or the error of a model that was never prepared.
+    pub fn net(&self) -> PluginResult<&N> {
+        self.net.as_ref().ok_or_else(|| unprepared(self.name))
+    }
+}
+
+/// `fn var_store` / `fn var_store_mut` of a `TrainableModel` whose [`Core`] is the
+/// field `core`.
+macro_rules! core_var_store {
+    () => {
+        fn var_store(&self) -> &tch::nn::VarStore {
+            &self.core.vs
+        }
+        fn var_store_mut(&mut self) -> &mut tch::nn::VarStore {
+            &mut self.core.vs
+        }
+    };
+}
+pub(crate) use core_var_store;
+
+/// Fit the normalisation scales, then the anchors (seeded from the model's seed), on
+/// the training split: the data-dependent constants of [`Norm`] and [`Prior`].
+pub fn fit_scales_and_anchors(
+    norm: &Norm,
+    prior: &Prior,
+    train: &Trajectories,
+    model_seed: u64,
+) -> PluginResult<()> {
+    norm.fit(train)?;
+    prior.fit(
+        train,
+        norm,
+        cuqds_contract::train::derive_seed(model_seed, "anchors"),
+    )
+}
+
 /// A stack of `Linear → ReLU` layers (`dims[0]` → … → `dims[n]`, ReLU after each).
 pub fn mlp(p: nn::Path, dims: &[i64]) -> nn::Sequential {
     let mut s = nn::seq();

@@ -22,7 +22,7 @@
 //! No dropout (training stays a deterministic function of the seed). At the defaults
 //! (`dim: 32`, `heads: 2`, `layers: 1`, K = 6) and L = 20, J = 30 it has **47,566**
 //! parameters (the neighbour branch included, used or not).
-use super::nets::{self, Heads, Norm, Prior};
+use super::nets::{self, Core, Heads, Norm, Prior};
 use cuqds_contract::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
 use serde::{Deserialize, Serialize};
@@ -143,36 +143,27 @@ struct Net {
 
 pub struct Transformer {
     p: Params,
-    seed: u64,
-    vs: nn::VarStore,
-    net: Option<Net>,
+    core: Core<Net>,
 }
 
 impl Transformer {
     pub fn new(p: Params, seed: u64) -> Self {
         Self {
             p,
-            seed,
-            vs: nn::VarStore::new(tch::Device::Cpu),
-            net: None,
+            core: Core::new("transformer", seed),
         }
     }
 }
 
 impl TrainableModel for Transformer {
-    fn var_store(&self) -> &nn::VarStore {
-        &self.vs
-    }
-    fn var_store_mut(&mut self) -> &mut nn::VarStore {
-        &mut self.vs
-    }
+    nets::core_var_store!();
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        if self.net.is_none() {
-            let root = self.vs.root();
+        let seed = self.core.seed();
+        let net = self.core.build_once(|root| {
             let (d, h) = (self.p.dim as i64, self.p.heads as i64);
             let l = train.obs_len;
             let p = &self.p;
-            let net = nets::seeded(self.seed, || {
+            {
                 let ln = |path: nn::Path| nn::layer_norm(path, vec![d], Default::default());
                 Net {
                     norm: Norm::new(&root / "norm"),
@@ -199,17 +190,12 @@ impl TrainableModel for Transformer {
                     heads: Heads::new(&root / "heads", d, p.modes, train.pred_len),
                     obs_len: l,
                 }
-            });
-            self.net = Some(net);
-        }
-        if let Some(n) = &self.net {
-            n.norm.fit(train)?;
-            n.prior.fit(train, &n.norm, derive_seed(self.seed, "anchors"))?;
-        }
-        Ok(())
+            }
+        });
+        nets::fit_scales_and_anchors(&net.norm, &net.prior, train, seed)
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.net.as_ref().ok_or_else(|| nets::unprepared("transformer"))?;
+        let net = self.core.net()?;
         nets::check_pred_len(batch, net.heads.j, "transformer")?;
         let (rel, last) = net.norm.input(batch);
         let b = rel.size()[0];
