@@ -115,8 +115,8 @@ pub struct TrainReport {
     pub samples_per_second: f64,
     /// Seconds of gradient training (0 without epochs).
     pub seconds: f64,
-    /// Seconds of `TrainableModel::prepare` (normalisation, anchors, a closed-form
-    /// fit), measured in this process, cached checkpoint or not.
+    /// Seconds of `TrainableModel::prepare` (normalisation, anchors) plus, without a
+    /// cached checkpoint, `TrainableModel::initialise` (e.g. a closed-form fit).
     pub prepare_seconds: f64,
 }
 
@@ -476,6 +476,9 @@ impl Trainer<'_> {
             }
         }
 
+        let t_init = Instant::now();
+        model.initialise(train)?;
+        let prepare_seconds = prepare_seconds + t_init.elapsed().as_secs_f64();
         let start = Instant::now();
         let (epochs, best_epoch, stopped_early) =
             self.train_loop(model, joint.as_deref_mut(), train, val, device)?;

@@ -5,7 +5,7 @@ use cuqds::config::{self, TrainConfig};
 use cuqds::pipeline::{self, CellResult, CellSink, RunError, RunOptions, StepColumns};
 use cuqds::progress::Progress;
 use cuqds::train::{CacheOptions, Trainer};
-use cuqds_contract::train::{Batch, Forward, JointLoss};
+use cuqds_contract::train::{Batch, Forward, JointLoss, TrainableModel};
 use cuqds_contract::{BaseModel, BuildCtx, PluginResult, PluginSpec, Splits};
 use cuqds_plugins::{DATASETS, MODELS};
 use std::collections::HashMap;
@@ -69,6 +69,26 @@ fn weights(vs: &nn::VarStore) -> Vec<(String, Vec<f32>)> {
     v
 }
 
+/// A trainer on the data set "small" with quiet progress.
+fn trainer<'a>(
+    cfg: &'a TrainConfig,
+    seed: u64,
+    model_spec: &'a PluginSpec,
+    estimator_spec: &'a PluginSpec,
+    cache: &'a CacheOptions,
+) -> Trainer<'a> {
+    Trainer {
+        cfg,
+        seed,
+        dataset: "small",
+        model_spec,
+        estimator_spec,
+        cache,
+        progress: &QUIET,
+        tag: "test",
+    }
+}
+
 fn train_once(
     yaml: &str,
     seed: u64,
@@ -80,17 +100,7 @@ fn train_once(
     let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
     let est = PluginSpec::named("toy");
     let cache = CacheOptions::default();
-    let trainer = Trainer {
-        cfg,
-        seed,
-        dataset: "small",
-        model_spec: &spec,
-        estimator_spec: &est,
-        cache: &cache,
-        progress: &QUIET,
-        tag: "test",
-    };
-    let report = trainer
+    let report = trainer(cfg, seed, &spec, &est, &cache)
         .run(
             m.trainable().expect("trainable"),
             joint,
@@ -804,6 +814,67 @@ fn linear_closed_form_is_the_least_squares_fit() {
     // A closed-form fit beats constant velocity on data with turns and accelerations.
     let cv = model("{name: constant_velocity, params: {window: 4}}", 0);
     assert!(best < top_mode_mse(cv.as_ref(), &data.train));
+}
+
+/// `linear` with a counter on `initialise`, its closed-form fit.
+struct CountInit {
+    inner: cuqds_plugins::models::linear::Linear,
+    inits: usize,
+}
+
+impl TrainableModel for CountInit {
+    fn var_store(&self) -> &nn::VarStore {
+        self.inner.var_store()
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        self.inner.var_store_mut()
+    }
+    fn forward(&self, batch: &Batch, train: bool) -> PluginResult<Forward> {
+        self.inner.forward(batch, train)
+    }
+    fn prepare(&mut self, train: &cuqds_contract::Trajectories) -> PluginResult<()> {
+        self.inner.prepare(train)
+    }
+    fn initialise(&mut self, train: &cuqds_contract::Trajectories) -> PluginResult<()> {
+        self.inits += 1;
+        self.inner.initialise(train)
+    }
+    fn trains(&self) -> bool {
+        self.inner.trains()
+    }
+}
+
+/// A cache hit loads `linear`'s closed-form weights instead of refitting them.
+#[test]
+fn cached_checkpoint_skips_the_closed_form_fit() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = small_data(6);
+    let spec = PluginSpec::named("linear");
+    let est = PluginSpec::named("none");
+    let cache = CacheOptions {
+        dir: Some(tmp.path().to_path_buf()),
+        retrain: false,
+    };
+    let cfg = quick_cfg();
+    let trainer = trainer(&cfg, 1, &spec, &est, &cache);
+    let mut runs = Vec::new();
+    for _ in 0..2 {
+        let mut m = CountInit {
+            inner: cuqds_plugins::models::linear::Linear::new(Default::default(), 1),
+            inits: 0,
+        };
+        let r = trainer.run(&mut m, None, &data.train, &data.val).unwrap();
+        let preds = m.predict_batched(&data.test, 64).unwrap();
+        runs.push((r.cached, m.inits, preds));
+    }
+    assert_eq!((runs[0].0, runs[0].1), (false, 1));
+    assert_eq!(
+        (runs[1].0, runs[1].1),
+        (true, 0),
+        "the fit ran despite the cache hit"
+    );
+    assert_eq!(runs[0].2, runs[1].2);
 }
 
 /// Mean (minADE, minFDE) over a split at k modes, as the accuracy metrics define them.

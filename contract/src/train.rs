@@ -197,6 +197,13 @@ pub trait TrainableModel: Send {
     fn prepare(&mut self, _train: &Trajectories) -> PluginResult<()> {
         Ok(())
     }
+    /// Called after `prepare` only when the weights are **not** loaded from a cached
+    /// checkpoint, before the first epoch (also when there are no epochs, e.g. a
+    /// frozen model): data-dependent initial weights, such as a closed-form fit,
+    /// belong here so that a cache hit does not recompute them. Default: nothing.
+    fn initialise(&mut self, _train: &Trajectories) -> PluginResult<()> {
+        Ok(())
+    }
     /// Move the parameters to `device` (called before `prepare`).
     fn to_device(&mut self, device: Device) -> PluginResult<()> {
         self.var_store_mut().set_device(device);

@@ -11,7 +11,8 @@
 //!   → Linear(2L, K)                                       logits [B, K]
 //! ```
 //!
-//! **Fitted in closed form** (f64, in `prepare`, before any gradient step):
+//! **Fitted in closed form** (f64, in `TrainableModel::initialise`, i.e. only when no
+//! cached checkpoint is loaded, before any gradient step):
 //!
 //! 1. one ridge regression of the normalised future on the normalised history,
 //!    W = (X̃ᵀX̃/n + λI)⁻¹ X̃ᵀỸ/n on centred data, the intercept unpenalised;
@@ -41,7 +42,7 @@ use tch::{Kind, Tensor};
 type Res<T> = PluginResult<T>;
 
 pub const PLUGIN: Plugin<dyn BaseModel> = Plugin {
-    summary: "ridge regression from the flattened history to K futures, with mode logits (trained)",
+    summary: "ridge regression from the flattened history to K futures, with mode logits (closed form)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -103,7 +104,6 @@ impl Linear {
 impl TrainableModel for Linear {
     nets::core_var_store!();
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        let seed = self.core.seed();
         let net = self.core.build_once(|root| {
             let (l, j, k) = (train.obs_len, train.pred_len, self.p.modes as i64);
             let inp = (l * D) as i64;
@@ -115,8 +115,11 @@ impl TrainableModel for Linear {
                 pred_len: j,
             }
         });
-        net.norm.fit(train)?;
-        let fit = closed_form(train, &net.norm, &self.p, derive_seed(seed, "kmeans"))?;
+        net.norm.fit(train)
+    }
+    fn initialise(&mut self, train: &Trajectories) -> PluginResult<()> {
+        let net = self.core.net()?;
+        let fit = closed_form(train, &net.norm, &self.p, derive_seed(self.core.seed(), "kmeans"))?;
         fit.store(net);
         Ok(())
     }
@@ -288,7 +291,7 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
             }
         }
     }
-    let (logits_w, logits_b) = lda(&x, &assign, p.modes, p.ridge);
+    let (logits_w, logits_b) = lda(&x, &assign, p.modes, p.ridge)?;
     let modes_w = Tensor::cat(&slopes.iter().map(|s| s.transpose(0, 1)).collect::<Vec<_>>(), 0);
     let modes_b = Tensor::cat(&icepts, 0);
     debug_assert_eq!(modes_w.size(), [k * dy, dx]);
@@ -313,7 +316,7 @@ fn winners(x: &Tensor, y: &Tensor, slopes: &[Tensor], icepts: &[Tensor]) -> Res<
 /// Linear discriminant analysis: logits_k(x) = xᵀΣ⁻¹μ_k − ½μ_kᵀΣ⁻¹μ_k + ln π_k with
 /// pooled within-class covariance Σ (+ λ·mean variance·I, since two features, the
 /// last point, are always 0) and add-one class frequencies π_k.
-fn lda(x: &Tensor, assign: &[i64], k: usize, lambda: f64) -> (Tensor, Tensor) {
+fn lda(x: &Tensor, assign: &[i64], k: usize, lambda: f64) -> Res<(Tensor, Tensor)> {
     let (n, d) = (x.size()[0], x.size()[1]);
     let a = Tensor::from_slice(assign);
     let mean = x.mean_dim(0, false, Kind::Double);
@@ -336,10 +339,10 @@ fn lda(x: &Tensor, assign: &[i64], k: usize, lambda: f64) -> (Tensor, Tensor) {
     let scale = (cov.trace().double_value(&[]) / d as f64).max(1e-12);
     let cov = cov + Tensor::eye(d, (Kind::Double, x.device())) * (lambda.max(1e-6) * scale);
     let mu = Tensor::stack(&means, 0); // [K, d]
-    let sol = solve_spd(&cov, &mu.transpose(0, 1)).unwrap_or_else(|_| mu.transpose(0, 1)); // [d, K]
+    let sol = solve_spd(&cov, &mu.transpose(0, 1))?; // [d, K]
     let w = sol.transpose(0, 1); // [K, d]
     let b = Tensor::from_slice(&prior) - (&w * &mu).sum_dim_intlist(1, false, Kind::Double) * 0.5;
-    (w, b)
+    Ok((w, b))
 }
 
 fn tch_err(e: tch::TchError) -> cuqds_contract::PluginError {

@@ -116,8 +116,8 @@ impl Prior {
         let rows = strided_rows(train.len(), KMEANS_SAMPLES);
         let mut r = Vec::with_capacity(rows.len() * j * D);
         for i in rows.into_iter().map(|i| i as usize) {
-            let v = cv_velocity(train.history_of(i), train.obs_len);
             let h = train.history_of(i);
+            let v = cv_velocity(h, train.obs_len);
             let last = [h[(train.obs_len - 1) * D], h[(train.obs_len - 1) * D + 1]];
             let f = train.future_of(i);
             for t in 0..j {
