@@ -633,6 +633,8 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    const GOLDEN_PAPER_SIGMA: u64 = 0x9323_f222_6336_5ae6;
+
     /// Plain-Rust f64 reference of the test-time variance (tests only).
     fn reference(x: &[f64], v: &[Vec<f64>], l1: f64, l2: f64, eps: f64) -> f64 {
         let k = |a: &[f64], b: &[f64]| {
@@ -741,6 +743,71 @@ mod tests {
         let v = f64s(&pca_inducing(&x, 2));
         assert!((v[0].abs() - 2.0).abs() < 1e-9 && v[1].abs() < 1e-9, "{v:?}");
         assert!((v[3].abs() - 0.1).abs() < 1e-9, "{v:?}");
+    }
+
+
+    /// A small random-walk stream with speeds that vary by sample, and a base model
+    /// that predicts "stay at the last point": residuals grow with speed.
+    pub(crate) fn golden_data(n: usize) -> Trajectories {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (l, j) = (8, 6);
+        let mut t = Trajectories::new(l, j, 0.1);
+        for i in 0..n {
+            let speed = 0.2 + 2.0 * rng.random::<f64>();
+            let heading = rng.random::<f64>() * 6.283;
+            let (mut x, mut y) = (0.0, 0.0);
+            for k in 0..l + j {
+                x += speed * heading.cos() + 0.1 * (rng.random::<f64>() - 0.5);
+                y += speed * heading.sin() + 0.1 * (rng.random::<f64>() - 0.5);
+                if k < l {
+                    t.history.extend([x, y]);
+                } else {
+                    t.future.extend([x, y]);
+                }
+            }
+            t.ids.push(i as u64);
+            t.scene.push(0);
+            t.timestamp.push(i as f64);
+        }
+        t.scene_names = vec!["s".into()];
+        t
+    }
+
+    /// Predicts the last observed point for every future step (one mode).
+    pub(crate) struct Stay;
+    impl BaseModel for Stay {
+        fn modes(&self) -> usize {
+            1
+        }
+        fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
+            let (l, j) = (data.obs_len, data.pred_len);
+            let mut modes = Vec::with_capacity(data.len() * j * D);
+            for i in 0..data.len() {
+                let h = data.history_of(i);
+                for _ in 0..j {
+                    modes.extend([h[(l - 1) * D], h[(l - 1) * D + 1]]);
+                }
+            }
+            Ok(Predictions { modes_per_sample: 1, pred_len: j, modes, probs: vec![1.0; data.len()] })
+        }
+    }
+
+    fn fnv(values: &[f64]) -> u64 {
+        values.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| (h ^ v.to_bits()).wrapping_mul(0x100_0000_01b3))
+    }
+
+    /// `variant: paper` is the estimator as it was before the consistent variant was
+    /// added (issue 12): its post-hoc fit and sigma are pinned bit for bit.
+    #[test]
+    fn paper_variant_sigma_is_unchanged_bit_for_bit() {
+        tch::set_num_threads(1);
+        let (train, test) = (golden_data(600), golden_data(50));
+        let mut g = Gpr::new(Params::default(), 3);
+        g.fit(&train, &Stay).unwrap();
+        let s = g.sigma(&test, &Stay.predict(&test).unwrap()).unwrap().unwrap();
+        println!("golden {:#x} first {:?}", fnv(&s.values), &s.values[..3]);
+        assert_eq!(fnv(&s.values), GOLDEN_PAPER_SIGMA);
     }
 
     #[test]
