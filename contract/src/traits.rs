@@ -34,10 +34,24 @@ pub trait BaseModel: Send {
 
 /// An uncertainty estimator: sigma(x) > 0 for the most probable mode (SPEC §5).
 pub trait Estimator: Send {
-    /// Fit on training data after the base model is trained (a no-op for estimators
-    /// without parameters); `model` predicts the training samples if that is needed.
-    fn fit(&mut self, _train: &Trajectories, _model: &dyn BaseModel) -> PluginResult<()> {
+    /// Fit after the base model is trained (a no-op for estimators without
+    /// parameters); `model` predicts the samples if that is needed. `val` is the
+    /// validation stream, in stream order, which the calibrator is initialised on next:
+    /// an estimator may fit on it (e.g. `gpr`'s `refit: validation`, `spci`'s
+    /// `fit_on: validation`) but must stay causal on the test stream.
+    fn fit(
+        &mut self,
+        _train: &Trajectories,
+        _val: &Trajectories,
+        _model: &dyn BaseModel,
+    ) -> PluginResult<()> {
         Ok(())
+    }
+    /// What the fit found, for the run's logs (e.g. trained kernel parameters, the
+    /// jitter a Cholesky factor needed, calibration of raw sigma on validation), as
+    /// (name, value) pairs; written next to the training logs. Default: nothing.
+    fn fit_report(&self) -> Vec<(String, f64)> {
+        Vec::new()
     }
     /// Sigma for every sample of a stream, from inputs and predictions only, or `None`
     /// if this estimator gives no uncertainty at all (estimator `none`: the base model

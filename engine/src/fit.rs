@@ -28,8 +28,9 @@ pub fn fit(ctx: &GroupCtx, data: &Loaded) -> Result<Fitted> {
         "{} fitting estimator {}",
         ctx.tag, cfg.estimator.name
     ));
-    estimator.fit(&data.splits.train, &*model)?;
+    estimator.fit(&data.splits.train, &data.splits.val, &*model)?;
     sp.finish();
+    report_fit(ctx, estimator.as_ref())?;
     Ok(Fitted { model, estimator })
 }
 
@@ -88,4 +89,25 @@ fn note_training(ctx: &GroupCtx, report: &TrainReport) {
             report.samples_per_second
         ));
     }
+}
+
+/// The estimator's [`cuqds_contract::Estimator::fit_report`], if it has one: a note on
+/// the progress line and `<run_dir>/training/<first cell>/estimator.json`.
+fn report_fit(ctx: &GroupCtx, estimator: &dyn TorchEstimator) -> Result<()> {
+    let report = estimator.fit_report();
+    if report.is_empty() {
+        return Ok(());
+    }
+    let line: Vec<String> = report.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
+    ctx.progress.note(format!(
+        "{} {} fitted: {}",
+        ctx.tag,
+        ctx.config().estimator.name,
+        line.join(", ")
+    ));
+    if let Some(dir) = &ctx.opts.run_dir {
+        let dir = dir.join("training").join(&ctx.cells[0].id);
+        crate::train::write_estimator_log(&dir, &report)?;
+    }
+    Ok(())
 }

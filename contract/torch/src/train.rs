@@ -258,6 +258,36 @@ pub fn winner_by_fde(modes: &Tensor, future: &Tensor) -> Tensor {
     })
 }
 
+/// Which mode an estimator's L2 sends its gradient to in joint training (issue 12):
+/// the paper lets it reach the most probable mode, whose residual L2 is computed on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelGrad {
+    /// The top mode (the paper's choice): L2 pulls it towards the conditional mean.
+    Top,
+    /// The value of the top mode's residual, the gradient of the *winning* mode (the
+    /// one L1 trains, by final displacement): sigma is still fitted to the top mode's
+    /// error, but L2 moves the mode L1 moves instead of dragging the top mode.
+    Winner,
+    /// No gradient to the base model: omega is trained on the model's residuals only.
+    None,
+}
+
+/// `[B, J, 2]` the residual y − top an estimator's L2 uses, with the gradient routed
+/// as `grad` says. Its value is always y − top; only where its gradient goes differs.
+pub fn routed_residual(grad: ModelGrad, future: &Tensor, top: &Tensor, fwd: &Forward) -> Tensor {
+    match grad {
+        ModelGrad::Top => future - top,
+        ModelGrad::None => future - top.detach(),
+        ModelGrad::Winner => {
+            let winner = gather_mode(&fwd.modes, &winner_by_fde(&fwd.modes, future));
+            // top.detach() + (w − w.detach()): the value of top, the gradient of w.
+            let routed = top.detach() + (&winner - winner.detach());
+            future - routed
+        }
+    }
+}
+
 /// A base model trained by gradient descent through the harness' trainer.
 ///
 /// Object-safe; reached through [`crate::TorchModel::trainable`].
@@ -392,6 +422,21 @@ pub trait JointLoss: Send {
     fn finish(&mut self) -> PluginResult<()> {
         Ok(())
     }
+    /// How the trainer steps omega. Default: [`JointOptimiser::Shared`], the model's
+    /// optimiser settings (learning rate, schedule, weight decay), as the paper trains.
+    fn optimiser(&self) -> JointOptimiser {
+        JointOptimiser::Shared
+    }
+}
+
+/// The optimiser of a joint loss' parameters (see [`JointLoss::optimiser`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum JointOptimiser {
+    /// The training config's optimiser, learning rate, schedule and weight decay.
+    Shared,
+    /// Adam at a constant learning rate `lr` without weight decay: a few kernel
+    /// hyperparameters should neither decay to zero nor follow the model's cosine.
+    Own { lr: f64 },
 }
 
 /// Serialises use of libtorch's process-wide random generator.

@@ -531,6 +531,22 @@ pub fn write_run_log(dir: &Path, report: &TrainReport, cells: &[String]) -> Resu
     )
 }
 
+/// `estimator.json`: what the estimator's fit found (`Estimator::fit_report`), a flat
+/// object (keys sorted); non-finite values are written as null.
+pub fn write_estimator_log(dir: &Path, report: &[(String, f64)]) -> Result<(), TrainError> {
+    let mut map = serde_json::Map::new();
+    for (k, v) in report {
+        map.insert(
+            k.clone(),
+            serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, Into::into),
+        );
+    }
+    write_file(
+        &dir.join("estimator.json"),
+        &(serde_json::to_string_pretty(&serde_json::Value::Object(map)).unwrap_or_default() + "\n"),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

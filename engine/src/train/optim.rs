@@ -6,7 +6,7 @@
 //! their union would.
 use super::TrainError;
 use cuqds::config::{Optimizer, Schedule, TrainConfig};
-use cuqds_contract_torch::train::{JointLoss, TrainableModel};
+use cuqds_contract_torch::train::{JointLoss, JointOptimiser, TrainableModel};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Kind, Tensor};
 
@@ -26,6 +26,8 @@ pub fn lr_at(cfg: &TrainConfig, epoch: usize) -> f64 {
 /// The optimisers of the trained var stores and the variables they step.
 pub(super) struct OptimiserSet {
     opts: Vec<nn::Optimizer>,
+    /// Per optimiser: follows the schedule (`set_lr`), false for a joint loss' own one.
+    scheduled: Vec<bool>,
     /// Every trainable variable of every optimiser, for the global gradient norm.
     vars: Vec<Tensor>,
     /// Clip the global gradient norm to this; 0 = off.
@@ -42,18 +44,29 @@ impl OptimiserSet {
     ) -> Result<Self, TrainError> {
         let mut set = Self {
             opts: Vec::new(),
+            scheduled: Vec::new(),
             vars: Vec::new(),
             grad_clip: cfg.grad_clip,
         };
         if model.trains() {
             set.vars.extend(model.var_store().trainable_variables());
             set.opts.push(build(model.var_store(), cfg)?);
+            set.scheduled.push(true);
         }
         if let Some(j) = joint {
             let v = j.var_store().trainable_variables();
             if !v.is_empty() {
                 set.vars.extend(v);
-                set.opts.push(build(j.var_store(), cfg)?);
+                match j.optimiser() {
+                    JointOptimiser::Shared => {
+                        set.opts.push(build(j.var_store(), cfg)?);
+                        set.scheduled.push(true);
+                    }
+                    JointOptimiser::Own { lr } => {
+                        set.opts.push(nn::Adam::default().build(j.var_store(), lr)?);
+                        set.scheduled.push(false);
+                    }
+                }
             }
         }
         Ok(set)
@@ -65,7 +78,12 @@ impl OptimiserSet {
     }
 
     pub fn set_lr(&mut self, lr: f64) {
-        for o in self.opts.iter_mut() {
+        for (o, _) in self
+            .opts
+            .iter_mut()
+            .zip(&self.scheduled)
+            .filter(|(_, s)| **s)
+        {
             o.set_lr(lr);
         }
     }

@@ -18,7 +18,7 @@
 //! 6,113 parameters (measured by the trainer).
 use cuqds_contract_torch::torch_error;
 use cuqds_contract_torch::TorchEstimator;
-use cuqds_contract_torch::train::{derive_seed, with_seed, Batch, Forward, JointLoss};
+use cuqds_contract_torch::train::{derive_seed, routed_residual, with_seed, Batch, Forward, JointLoss, ModelGrad};
 use cuqds_contract::{
     defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
 };
@@ -54,6 +54,8 @@ pub struct Params {
     pub fit_epochs: usize,
     pub fit_lr: f64,
     pub fit_batch: usize,
+    /// Which mode L2's gradient reaches in joint training (`top`: the paper's).
+    pub model_grad: ModelGrad,
 }
 
 impl Default for Params {
@@ -65,6 +67,7 @@ impl Default for Params {
             fit_epochs: 5,
             fit_lr: 2e-3,
             fit_batch: 256,
+            model_grad: ModelGrad::Top,
         }
     }
 }
@@ -196,16 +199,17 @@ impl JointLoss for Direct {
         self.build_net(train);
         Ok(())
     }
-    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+    fn loss(&self, batch: &Batch, top: &Tensor, fwd: &Forward) -> PluginResult<Tensor> {
         let net = self.net.as_ref().ok_or_else(|| PluginError::runtime("direct: loss before prepare"))?;
         let future = batch.future.as_ref().ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
-        Ok(Self::nll(&net.forward(&batch.history), &(future - top)))
+        let e = routed_residual(self.p.model_grad, future, top, fwd);
+        Ok(Self::nll(&net.forward(&batch.history), &e))
     }
 }
 
 impl Estimator for Direct {
 
-    fn fit(&mut self, train: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+    fn fit(&mut self, train: &Trajectories, _val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
         let trained_jointly = self.net.is_some() && self.initial.as_ref() != Some(&flat(&self.vs));
         if trained_jointly {
             return Ok(());

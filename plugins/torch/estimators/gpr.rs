@@ -1,32 +1,52 @@
 //! `gpr`: the CUQDS Gaussian-process uncertainty estimator (paper section "Gaussian
-//! Process Regression Module"; SPEC §5).
+//! Process Regression Module"; SPEC §5), in two variants.
 //!
 //! * Kernel k(x, x') = l1² exp(−‖x − x'‖² / (2 l2²)) on flattened, standardised
-//!   histories; l1, l2, sigma_eps are kept positive as softplus(raw) + floor.
-//! * Inducing variables: PCA of the standardised training histories — the (L·D)×(L·D)
-//!   covariance, never an N×N matrix — v_i = sqrt(λ_i) u_i for the top M eigenpairs
-//!   (M ≤ L·D), or k-means centroids (`inducing: kmeans`, any M).
-//! * Training loss (the paper's L2 as a negative log-likelihood, [`GprKernel::loss`]):
-//!   v_i = mean_j k(x_i, v_j) + sigma_eps², L2 = mean_i [e_i·e_i/(2 v_i) +
-//!   (JD/2) log v_i + (JD/2) log 2π]. The residual e enters as a tensor, so in joint training its
-//!   gradient reaches the base model. Without joint training, `fit` minimises L2 over
-//!   the kernel parameters alone, on the fixed base model's training residuals.
+//!   histories; l1, l2 and sigma_eps are kept positive as softplus(raw) + floor. With
+//!   `scale_features`, two globally standardised features the per-sample
+//!   standardisation removes — log of the last displacement (speed) and log of the
+//!   mean second difference (roughness) — join the input with their own lengthscale
+//!   l3: k = l1² exp(−‖x_a − x'_a‖²/(2 l2²) − ‖s − s'‖²/(2 l3²)).
+//! * Inducing variables: PCA of the training inputs — the F×F covariance, never an
+//!   N×N matrix — v_i = sqrt(λ_i) u_i for the top M eigenpairs (M ≤ F), optionally
+//!   without the components whose eigenvalue is below `pca_min_eigen`·λ_max
+//!   (per-sample standardisation makes two of them exactly zero: inducing points at
+//!   the centre that carry no x-dependent information); or k-means centroids
+//!   (`inducing: kmeans`, any M).
 //! * Test-time variance: sigma² = k(x,x) − K_xM [K_MM + sigma_eps² I]⁻¹ K_Mx via an f64
 //!   Cholesky factor, cached until the parameters change; retried with growing jitter
-//!   if it fails; clamped at `variance_floor`; `predictive_noise` adds sigma_eps².
+//!   if it fails; clamped at max(`variance_floor`, `relative_floor`·l1²).
+//! * Training loss L2, a Gaussian NLL of the top mode's residual e over its J·D
+//!   coordinates, L2 = mean_i [e_i·e_i/(2 v_i) + (JD/2) log v_i + (JD/2) log 2π]
+//!   (`l2_reduction: mean` divides it by J·D, so that per coordinate it weighs like L1):
+//!   - `variant: paper` — v_i = l1² mean_j r(x_i, v_j) + sigma_eps², the paper's form.
+//!     It rises near the inducing points while the test-time variance falls there, so
+//!     L2 does not determine the test-time scale (SPEC §5);
+//!   - `variant: consistent` — v_i = sigma²(x_i) + sigma_eps², the very predictive
+//!     variance used at test time (with predictive noise), through a differentiable f64
+//!     Cholesky of K_MM + sigma_eps² I (+ the jitter it needs).
+//!   In joint training e keeps the base model's graph (`model_grad` says which mode the
+//!   gradient reaches); otherwise `fit` minimises L2 over the kernel parameters alone,
+//!   on the fixed model's training residuals. `refit: validation` then re-fits them on
+//!   the final model's validation residuals (held out from training).
 //! * `per_step`: separate (l1, sigma_eps) per future step, giving sigma_j.
-use cuqds_contract_torch::torch_error;
-use cuqds_contract_torch::TorchEstimator;
+//!
+//! Options left out (`null`) take the variant's value: `variant: paper` alone is the
+//! estimator exactly as published (and as this harness had it before issue 12, pinned
+//! bit for bit by a test); `variant: consistent` alone is the configuration the study
+//! in `docs/uq-study.md` chose. [`Params::resolved`] lists both.
 use cuqds_contract::{
     defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
 };
+use cuqds_contract_torch::torch_error;
+use cuqds_contract_torch::train::{routed_residual, Batch, Forward, JointLoss, JointOptimiser, ModelGrad};
+use cuqds_contract_torch::TorchEstimator;
 use serde::{Deserialize, Serialize};
-use std::cell::RefCell;
-use cuqds_contract_torch::train::{Batch, Forward, JointLoss};
+use std::cell::{Cell, RefCell};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
-    summary: "CUQDS Gaussian process regression: RBF kernel, PCA inducing variables, f64 Cholesky variance",
+    summary: "CUQDS Gaussian process regression (variant paper | consistent): RBF kernel, PCA inducing variables, f64 Cholesky variance",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -38,10 +58,28 @@ pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
         c.positive("fit_lr", p.fit_lr);
         c.at_least("fit_batch", p.fit_batch, 1);
         c.at_least("fit_samples", p.fit_samples, 2);
+        if let Some(lr) = p.kernel_lr {
+            c.positive("kernel_lr", lr);
+        }
+        if let Some(f) = p.relative_floor {
+            c.require("relative_floor", (0.0..1.0).contains(&f), "a number in [0, 1)", f);
+        }
+        if let Some(t) = p.pca_min_eigen {
+            c.require("pca_min_eigen", (0.0..1.0).contains(&t), "a number in [0, 1)", t);
+        }
         c.finish()?;
         Ok(Box::new(Gpr::new(p, ctx.seed)))
     },
 };
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// The paper's L2 (module docs): the published method.
+    Paper,
+    /// L2 on the test-time predictive variance.
+    Consistent,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -60,17 +98,48 @@ pub enum Standardise {
     None,
 }
 
+/// How L2 reduces over the J·D coordinates of a residual.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reduction {
+    /// Summed (the paper's NLL): per coordinate ~J·D times L1's pull.
+    Sum,
+    /// Averaged: the NLL per coordinate.
+    Mean,
+}
+
+/// Where the kernel parameters are fitted after the base model is final.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Refit {
+    /// Joint training's values (or the post-hoc fit on training residuals) are kept.
+    None,
+    /// Re-fit on the final model's validation residuals (held out from training).
+    Validation,
+}
+
+/// The kernel parameters' optimiser in joint training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KernelOptimiser {
+    /// The model's optimiser, schedule and weight decay (the paper's joint training).
+    Shared,
+    /// Adam at `kernel_lr`, constant, no weight decay.
+    Own,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
+    pub variant: Variant,
     pub inducing: Inducing,
-    /// M, the number of inducing variables (`pca`: capped at L·D, the number of
-    /// principal components).
+    /// M, the number of inducing variables (`pca`: capped at the input width).
     pub inducing_points: usize,
     pub standardise: Standardise,
     /// Added to the std in standardisation (metres).
     pub std_eps: f64,
-    /// Add sigma_eps² to the test-time variance.
+    /// Add sigma_eps² to the test-time variance (`consistent` always does: its L2 is
+    /// fitted on that variance).
     pub predictive_noise: bool,
     /// One (l1, sigma_eps) per future step: sigma_j.
     pub per_step: bool,
@@ -78,19 +147,32 @@ pub struct Params {
     pub variance_floor: f64,
     /// Floor added after softplus to l1, l2 and sigma_eps.
     pub param_floor: f64,
-    /// Optimiser steps on the kernel parameters when not trained jointly (0 = keep the
-    /// data-driven initialisation).
+    /// Optimiser steps on the kernel parameters in a post-hoc fit or refit (0 = keep
+    /// the data-driven initialisation).
     pub fit_steps: usize,
     pub fit_lr: f64,
     pub fit_batch: usize,
     /// Training samples used for PCA / k-means, initialisation and fitting (a
     /// deterministic subsample when the split is larger).
     pub fit_samples: usize,
+    // Options whose `null` means "the variant's value" (`Params::resolved`).
+    pub l2_reduction: Option<Reduction>,
+    pub model_grad: Option<ModelGrad>,
+    pub refit: Option<Refit>,
+    pub optimiser: Option<KernelOptimiser>,
+    /// Learning rate of `optimiser: own`.
+    pub kernel_lr: Option<f64>,
+    /// The variance floor relative to l1² (per future step with `per_step`).
+    pub relative_floor: Option<f64>,
+    /// Drop PCA components whose eigenvalue is below this share of the largest.
+    pub pca_min_eigen: Option<f64>,
+    pub scale_features: Option<bool>,
 }
 
 impl Default for Params {
     fn default() -> Self {
         Self {
+            variant: Variant::Consistent,
             inducing: Inducing::Pca,
             inducing_points: 32,
             standardise: Standardise::PerSample,
@@ -103,11 +185,61 @@ impl Default for Params {
             fit_lr: 0.05,
             fit_batch: 1024,
             fit_samples: 20_000,
+            l2_reduction: None,
+            model_grad: None,
+            refit: None,
+            optimiser: None,
+            kernel_lr: None,
+            relative_floor: None,
+            pca_min_eigen: None,
+            scale_features: None,
+        }
+    }
+}
+
+/// The options after the variant has filled in what the config left out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Resolved {
+    pub l2_reduction: Reduction,
+    pub model_grad: ModelGrad,
+    pub refit: Refit,
+    pub optimiser: KernelOptimiser,
+    pub kernel_lr: f64,
+    pub relative_floor: f64,
+    pub pca_min_eigen: f64,
+    pub scale_features: bool,
+    /// sigma_eps² is part of the test-time variance.
+    pub predictive_noise: bool,
+}
+
+impl Params {
+    /// `variant: paper` fills in the published method (sum, top mode, no refit, the
+    /// model's optimiser, no extra floor, every PCA component, no scale features);
+    /// `variant: consistent` the choices of the study (`docs/uq-study.md`).
+    pub fn resolved(&self) -> Resolved {
+        let (red, grad, refit, opt, rel, eig, scale) = match self.variant {
+            Variant::Paper => (Reduction::Sum, ModelGrad::Top, Refit::None, KernelOptimiser::Shared, 0.0, 0.0, false),
+            Variant::Consistent => {
+                (Reduction::Mean, ModelGrad::Winner, Refit::Validation, KernelOptimiser::Own, 1e-3, 1e-6, true)
+            }
+        };
+        Resolved {
+            l2_reduction: self.l2_reduction.unwrap_or(red),
+            model_grad: self.model_grad.unwrap_or(grad),
+            refit: self.refit.unwrap_or(refit),
+            optimiser: self.optimiser.unwrap_or(opt),
+            kernel_lr: self.kernel_lr.unwrap_or(0.01),
+            relative_floor: self.relative_floor.unwrap_or(rel),
+            pca_min_eigen: self.pca_min_eigen.unwrap_or(eig),
+            scale_features: self.scale_features.unwrap_or(scale),
+            predictive_noise: self.predictive_noise || self.variant == Variant::Consistent,
         }
     }
 }
 
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
+/// Offset inside the log of the scale features (metres per step).
+const SCALE_OFFSET: f64 = 1e-2;
 
 fn f64s(t: &Tensor) -> Vec<f64> {
     Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default()
@@ -174,8 +306,25 @@ fn column_stats(x: &[f64], f: usize) -> (Vec<f64>, Vec<f64>) {
     (mean, var.into_iter().map(f64::sqrt).collect())
 }
 
-/// PCA inducing variables from the (F×F) covariance: v_i = sqrt(λ_i) u_i, top `m`.
-pub fn pca_inducing(x: &Tensor, m: usize) -> Tensor {
+/// `[B, 2]` f64, before standardisation: ln(offset + |x_{L−1} − x_{L−2}|) and
+/// ln(offset + mean_t |x_{t+1} − 2 x_t + x_{t−1}|) of histories `[B, L, 2]`.
+pub fn raw_scale_features(history: &Tensor) -> Tensor {
+    let h = history.to_kind(Kind::Double);
+    let l = h.size()[1];
+    let norm = |t: Tensor| t.square().sum_dim_intlist(-1, false, Kind::Double).sqrt();
+    let last = if l >= 2 { norm(h.select(1, l - 1) - h.select(1, l - 2)) } else { h.select(1, 0).sum_dim_intlist(-1, false, Kind::Double) * 0.0 };
+    let rough = if l >= 3 {
+        let d2 = h.narrow(1, 2, l - 2) - h.narrow(1, 1, l - 2) * 2.0 + h.narrow(1, 0, l - 2);
+        norm(d2).mean_dim(1, false, Kind::Double)
+    } else {
+        &last * 0.0
+    };
+    Tensor::stack(&[(last + SCALE_OFFSET).log(), (rough + SCALE_OFFSET).log()], 1)
+}
+
+/// PCA of the rows of `x` `[N, F]` from the (F×F) covariance: the top `m` components
+/// v_i = sqrt(λ_i) u_i `[m, F]`, largest first, and their eigenvalues λ_i.
+fn pca_components(x: &Tensor, m: usize) -> (Tensor, Vec<f64>) {
     let n = x.size()[0].max(1) as f64;
     let xc = x - x.mean_dim(0, true, Kind::Double);
     let cov = xc.transpose(0, 1).matmul(&xc) / n;
@@ -183,9 +332,27 @@ pub fn pca_inducing(x: &Tensor, m: usize) -> Tensor {
     // eigh sorts ascending: take the last m, largest first.
     let f = evals.size()[0];
     let idx = Tensor::arange_start_step(f - 1, f - 1 - m as i64, -1, (Kind::Int64, Device::Cpu));
-    let lam = evals.index_select(0, &idx).clamp_min(0.0).sqrt();
+    let lam = evals.index_select(0, &idx).clamp_min(0.0);
     let u = evecs.index_select(1, &idx); // [F, m]
-    (u * lam.unsqueeze(0)).transpose(0, 1).contiguous()
+    let v = (u * lam.sqrt().unsqueeze(0)).transpose(0, 1).contiguous();
+    (v, f64s(&lam))
+}
+
+/// PCA inducing variables v_i = sqrt(λ_i) u_i, the top `m`.
+pub fn pca_inducing(x: &Tensor, m: usize) -> Tensor {
+    pca_components(x, m).0
+}
+
+/// PCA inducing variables without the components whose eigenvalue is below
+/// `min_eigen`·λ_max (`min_eigen = 0` keeps all, as [`pca_inducing`]); at least one.
+pub fn pca_inducing_filtered(x: &Tensor, m: usize, min_eigen: f64) -> Tensor {
+    let (v, lam) = pca_components(x, m);
+    if min_eigen <= 0.0 {
+        return v;
+    }
+    let max = lam.first().copied().unwrap_or(0.0);
+    let keep = lam.iter().take_while(|&&l| l >= min_eigen * max && l > 0.0).count().max(1);
+    v.narrow(0, 0, keep as i64).contiguous()
 }
 
 /// k-means++ initialisation and Lloyd iterations, deterministic for `seed`.
@@ -245,9 +412,9 @@ fn sq_dist(x: &Tensor, v: &Tensor) -> Tensor {
     (xx + vv - x.matmul(&v.transpose(0, 1)) * 2.0).clamp_min(0.0)
 }
 
-/// Lower Cholesky factor of the SPD batch `a` `[P, M, M]`, adding growing jitter on
-/// failure (1e-10 up to 1e-2 of the mean diagonal).
-pub fn robust_cholesky(a: &Tensor) -> PluginResult<Tensor> {
+/// Lower Cholesky factor of the SPD batch `a` `[P, M, M]` and the jitter it needed:
+/// growing jitter on failure (1e-10 up to 1e-2 of the mean diagonal).
+pub fn robust_cholesky(a: &Tensor) -> PluginResult<(Tensor, f64)> {
     let m = a.size()[a.dim() - 1];
     let eye = Tensor::eye(m, (Kind::Double, a.device()));
     let scale = a.diagonal(0, -2, -1).mean(Kind::Double).double_value(&[]).abs().max(1e-300);
@@ -256,7 +423,7 @@ pub fn robust_cholesky(a: &Tensor) -> PluginResult<Tensor> {
         let (l, info) = (a + &eye * jitter).linalg_cholesky_ex(false, false);
         let ok = info.abs().sum(Kind::Int64).int64_value(&[]) == 0 && l.isfinite().all().int64_value(&[]) == 1;
         if ok {
-            return Ok(l);
+            return Ok((l, jitter));
         }
         jitter = if jitter == 0.0 { 1e-10 * scale } else { jitter * 10.0 };
         if jitter > 1e-2 * scale {
@@ -267,30 +434,64 @@ pub fn robust_cholesky(a: &Tensor) -> PluginResult<Tensor> {
     }
 }
 
-/// GP posterior variance `[N, P]` (module docs), for explicit parameters: used by
-/// the estimator (through its cache) and by the property tests.
-pub fn gp_variance(x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor, floor: f64) -> PluginResult<Tensor> {
-    let chol = factor(v, l1, l2, eps)?;
-    Ok(variance_with(&chol, x, v, l1, l2, floor))
+/// Fixed (no-gradient) lengthscales: l2 of the history part and, with scale features,
+/// l3 of the last `2` columns.
+#[derive(Debug, Clone, Copy)]
+struct Lengths {
+    l2: f64,
+    l3: Option<f64>,
 }
 
-/// Cholesky factors `[P, M, M]` of l1_p² R + eps_p² I, R = exp(−‖v_i − v_j‖²/(2 l2²)).
-fn factor(v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor) -> PluginResult<Tensor> {
+/// log r(x, v) = −‖x − v‖²/(2 l2²) (− the scale part), `[N, M]`, no gradient.
+fn log_r_fixed(x: &Tensor, v: &Tensor, len: Lengths) -> Tensor {
+    match len.l3 {
+        // Exactly the expression of the paper-only estimator (bit-identical sigma).
+        None => sq_dist(x, v) / (-2.0 * len.l2 * len.l2),
+        Some(l3) => {
+            let (xa, xs) = split_scale(x);
+            let (va, vs) = split_scale(v);
+            sq_dist(&xa, &va) / (-2.0 * len.l2 * len.l2) + sq_dist(&xs, &vs) / (-2.0 * l3 * l3)
+        }
+    }
+}
+
+/// (history part, scale part) of inputs with scale features (the last 2 columns).
+fn split_scale(x: &Tensor) -> (Tensor, Tensor) {
+    let f = x.size()[1];
+    (x.narrow(1, 0, f - 2), x.narrow(1, f - 2, 2))
+}
+
+/// GP posterior variance `[N, P]` (module docs), for explicit parameters: used by
+/// the property tests.
+pub fn gp_variance(x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor, floor: f64) -> PluginResult<Tensor> {
+    let len = Lengths { l2, l3: None };
+    let (chol, _) = factor(v, l1, len, eps)?;
+    Ok(variance_with(&chol, x, v, l1, len, floor))
+}
+
+/// Cholesky factors `[P, M, M]` of l1_p² R + eps_p² I, R = exp(log r(v_i, v_j)), and
+/// the jitter they needed.
+fn factor(v: &Tensor, l1: &Tensor, len: Lengths, eps: &Tensor) -> PluginResult<(Tensor, f64)> {
     let _g = tch::no_grad_guard();
     let m = v.size()[0];
-    let r = (sq_dist(v, v) / (-2.0 * l2 * l2)).exp();
+    let r = log_r_fixed(v, v, len).exp();
     let eye = Tensor::eye(m, (Kind::Double, v.device()));
     let a = r.unsqueeze(0) * l1.square().view([-1, 1, 1]) + eye.unsqueeze(0) * eps.square().view([-1, 1, 1]);
     robust_cholesky(&a)
 }
 
-fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, floor: f64) -> Tensor {
+/// sigma² `[N, P]` without noise, unclamped.
+fn posterior_variance(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: Lengths) -> Tensor {
     let _g = tch::no_grad_guard();
-    let r = (sq_dist(x, v) / (-2.0 * l2 * l2)).exp(); // [N, M]
+    let r = log_r_fixed(x, v, len).exp(); // [N, M]
     let l1sq = l1.square().view([-1, 1, 1]); // [P,1,1]
     let k_mx = r.transpose(0, 1).unsqueeze(0) * &l1sq; // [P, M, N]
     let w = chol.linalg_solve_triangular(&k_mx, false, true, false); // L w = K_Mx
-    let var = l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double); // [P, N]
+    l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double) // [P, N]
+}
+
+fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: Lengths, floor: f64) -> Tensor {
+    let var = posterior_variance(chol, x, v, l1, len);
     var.clamp_min(floor).transpose(0, 1).contiguous()
 }
 
@@ -299,8 +500,17 @@ pub struct GprKernel {
     raw_l1: Tensor,
     raw_l2: Tensor,
     raw_eps: Tensor,
+    /// The scale features' lengthscale (only with `scale_features`).
+    raw_l3: Option<Tensor>,
     pub inducing: Tensor,
     floor: f64,
+    variant: Variant,
+    reduction: Reduction,
+    /// Lower clamp of the variance: absolute and relative to l1².
+    var_floor: f64,
+    relative_floor: f64,
+    /// The jitter the last differentiable Cholesky factor needed (consistent L2).
+    jitter: Cell<f64>,
 }
 
 impl GprKernel {
@@ -313,18 +523,75 @@ impl GprKernel {
     pub fn eps(&self) -> Tensor {
         self.raw_eps.softplus() + self.floor
     }
+    pub fn l3(&self) -> Option<Tensor> {
+        self.raw_l3.as_ref().map(|r| r.softplus() + self.floor)
+    }
 
-    /// The paper's L2 as an NLL: `x` `[B, F]` standardised inputs, `e` `[B, J, 2]`
-    /// residuals (may carry the base model's gradient). Per-step parameters give a
-    /// separate variance per future step.
-    pub fn loss(&self, x: &Tensor, e: &Tensor) -> Tensor {
-        let e = e.to_kind(Kind::Double);
+    fn lengths(&self) -> Lengths {
+        Lengths {
+            l2: self.l2().double_value(&[0]),
+            l3: self.l3().map(|t| t.double_value(&[0])),
+        }
+    }
+
+    /// log r(x, v) `[N, M]` with the gradient of the lengthscales.
+    fn log_r(&self, x: &Tensor, v: &Tensor) -> Tensor {
         let l2 = self.l2();
-        let r = (sq_dist(x, &self.inducing) / (l2.square() * -2.0)).exp().mean_dim(1, false, Kind::Double); // [B]
+        match self.l3() {
+            None => sq_dist(x, v) / (l2.square() * -2.0),
+            Some(l3) => {
+                let (xa, xs) = split_scale(x);
+                let (va, vs) = split_scale(v);
+                sq_dist(&xa, &va) / (l2.square() * -2.0) + sq_dist(&xs, &vs) / (l3.square() * -2.0)
+            }
+        }
+    }
+
+    /// The variance floor `[1, P]`, or the absolute floor alone.
+    fn clamp(&self, var: Tensor, l1: &Tensor) -> Tensor {
+        if self.relative_floor > 0.0 {
+            let f = (l1.square() * self.relative_floor).clamp_min(self.var_floor).unsqueeze(0);
+            var.maximum(&f)
+        } else {
+            var.clamp_min(self.var_floor)
+        }
+    }
+
+    /// `variant: consistent`'s training variance `[B, P]`: the test-time predictive
+    /// variance sigma²(x) + sigma_eps², differentiable in l1, l2, l3 and sigma_eps.
+    pub fn train_variance(&self, x: &Tensor) -> PluginResult<Tensor> {
         let (l1, eps) = (self.l1(), self.eps());
-        let p = l1.size()[0];
-        // v [B, P]: mean_j k(x_i, v_j) + eps².
-        let v = r.unsqueeze(1) * l1.square().unsqueeze(0) + eps.square().unsqueeze(0);
+        let v = &self.inducing;
+        let m = v.size()[0];
+        let l1sq = l1.square().view([-1, 1, 1]);
+        let eye = Tensor::eye(m, (Kind::Double, v.device())).unsqueeze(0);
+        let a = self.log_r(v, v).exp().unsqueeze(0) * &l1sq + &eye * eps.square().view([-1, 1, 1]);
+        // The jitter the fixed-parameter factor needs, then the same factor with grad.
+        let (_, jitter) = tch::no_grad(|| robust_cholesky(&a.detach()))?;
+        self.jitter.set(jitter);
+        let chol = (a + eye * jitter).linalg_cholesky(false);
+        let k_mx = self.log_r(x, v).exp().transpose(0, 1).unsqueeze(0) * &l1sq; // [P, M, B]
+        let w = chol.linalg_solve_triangular(&k_mx, false, true, false);
+        let var = l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double); // [P, B]
+        Ok(self.clamp(var.transpose(0, 1), &l1) + eps.square().unsqueeze(0))
+    }
+
+    /// The paper's v_i = l1² mean_j r(x_i, v_j) + sigma_eps², `[B, P]`.
+    fn paper_variance(&self, x: &Tensor) -> Tensor {
+        let r = self.log_r(x, &self.inducing).exp().mean_dim(1, false, Kind::Double); // [B]
+        let (l1, eps) = (self.l1(), self.eps());
+        r.unsqueeze(1) * l1.square().unsqueeze(0) + eps.square().unsqueeze(0)
+    }
+
+    /// L2 as an NLL: `x` `[B, F]` inputs, `e` `[B, J, 2]` residuals (may carry the
+    /// base model's gradient). Per-step parameters give a variance per future step.
+    pub fn loss(&self, x: &Tensor, e: &Tensor) -> PluginResult<Tensor> {
+        let e = e.to_kind(Kind::Double);
+        let v = match self.variant {
+            Variant::Paper => self.paper_variance(x),
+            Variant::Consistent => self.train_variance(x)?,
+        };
+        let p = v.size()[1];
         let sq = e.square().sum_dim_intlist(2, false, Kind::Double); // [B, J]
         let j = sq.size()[1];
         let (sq, per) = if p == 1 {
@@ -333,41 +600,58 @@ impl GprKernel {
             (sq, D as f64)
         };
         let nll = &sq / (&v * 2.0) + v.log() * (per / 2.0) + per / 2.0 * LN_2PI;
-        nll.sum_dim_intlist(1, false, Kind::Double).mean(Kind::Double)
+        let total = nll.sum_dim_intlist(1, false, Kind::Double).mean(Kind::Double);
+        Ok(match self.reduction {
+            Reduction::Sum => total,
+            Reduction::Mean => total / (j * D as i64) as f64,
+        })
     }
 
     fn values(&self) -> Vec<f64> {
         let mut v = f64s(&self.raw_l1);
         v.extend(f64s(&self.raw_l2));
         v.extend(f64s(&self.raw_eps));
+        if let Some(r) = &self.raw_l3 {
+            v.extend(f64s(r));
+        }
         v
     }
 }
 
+/// Mean and std of the two scale features over the training inputs.
+type ScaleStats = ([f64; 2], [f64; 2]);
+
 pub struct Gpr {
     p: Params,
+    r: Resolved,
     seed: u64,
-    /// omega (raw l1, l2, sigma_eps), f64; checkpointed by the trainer in joint training.
+    /// omega (raw l1, l2, sigma_eps, l3), f64; checkpointed by the trainer in joint training.
     vs: nn::VarStore,
     kernel: Option<GprKernel>,
     /// Parameter values right after `prepare`: still equal at `fit` means the kernel
     /// was not trained jointly (nor loaded from a checkpoint), so `fit` trains it.
     initial: Option<Vec<f64>>,
     global: Option<(Vec<f64>, Vec<f64>)>,
-    /// (parameter values the factor was computed for, factor).
-    cache: RefCell<Option<(Vec<f64>, Tensor)>>,
+    scale_stats: Option<ScaleStats>,
+    /// (parameter values the factor was computed for, factor, its jitter).
+    cache: RefCell<Option<(Vec<f64>, Tensor, f64)>>,
+    /// What `fit` measured (`Estimator::fit_report`).
+    report: Vec<(String, f64)>,
 }
 
 impl Gpr {
     pub fn new(p: Params, seed: u64) -> Self {
         Self {
+            r: p.resolved(),
             p,
             seed,
             vs: nn::VarStore::new(Device::Cpu),
             kernel: None,
             initial: None,
             global: None,
+            scale_stats: None,
             cache: RefCell::new(None),
+            report: Vec::new(),
         }
     }
 
@@ -375,25 +659,45 @@ impl Gpr {
         self.kernel.as_ref()
     }
 
-    /// Standardised flattened inputs of `data` as a `[N, L·D]` f64 tensor.
+    /// Standardised flattened inputs of `data` as a `[N, F]` f64 tensor (F = L·D, + 2
+    /// scale features).
     pub fn inputs(&self, data: &Trajectories) -> Tensor {
         let x = standardise(&data.history, data.len(), data.obs_len, self.p.standardise, self.p.std_eps, self.global.as_ref());
-        Tensor::from_slice(&x)
+        let x = Tensor::from_slice(&x)
             .view([data.len() as i64, (data.obs_len * D) as i64])
-            .to_device(self.vs.device())
+            .to_device(self.vs.device());
+        if !self.r.scale_features {
+            return x;
+        }
+        let h = Tensor::from_slice(&data.history)
+            .view([data.len() as i64, data.obs_len as i64, D as i64])
+            .to_device(self.vs.device());
+        Tensor::cat(&[x, self.scale_features(&h)], 1)
     }
 
-    /// The same standardisation on a batch of histories `[B, L, 2]` (any float kind,
-    /// on the var store's device), as a `[B, L·D]` f64 tensor.
+    /// `[B, 2]` standardised scale features of histories `[B, L, 2]`.
+    fn scale_features(&self, h: &Tensor) -> Tensor {
+        let s = raw_scale_features(h);
+        match &self.scale_stats {
+            Some((mean, std)) => {
+                let dev = s.device();
+                (s - Tensor::from_slice(mean).to_device(dev)) / Tensor::from_slice(std).to_device(dev)
+            }
+            None => s,
+        }
+    }
+
+    /// The same inputs for a batch of histories `[B, L, 2]` (any float kind, on the
+    /// var store's device), as a `[B, F]` f64 tensor.
     fn batch_inputs(&self, history: &Tensor) -> Tensor {
         let h = history.to_kind(Kind::Double);
         let b = h.size()[0];
         let x = match self.p.standardise {
-            Standardise::None => h,
+            Standardise::None => h.shallow_clone(),
             Standardise::PerSample => {
                 let mean = h.mean_dim(1, true, Kind::Double);
                 let std = (&h - &mean).square().mean_dim(1, true, Kind::Double).sqrt() + self.p.std_eps;
-                (h - mean) / std
+                (&h - mean) / std
             }
             Standardise::Global => match &self.global {
                 Some((mean, std)) => {
@@ -401,12 +705,17 @@ impl Gpr {
                     let shape = h.size();
                     let m = Tensor::from_slice(mean).to_device(dev).view(&shape[1..]);
                     let s = Tensor::from_slice(std).to_device(dev).view(&shape[1..]) + self.p.std_eps;
-                    (h - m) / s
+                    (&h - m) / s
                 }
-                None => h,
+                None => h.shallow_clone(),
             },
         };
-        x.reshape([b, -1])
+        let x = x.reshape([b, -1]);
+        if self.r.scale_features {
+            Tensor::cat(&[x, self.scale_features(&h)], 1)
+        } else {
+            x
+        }
     }
 
     /// Inducing variables, data-driven initial parameters, and the kernel's var store,
@@ -423,25 +732,39 @@ impl Gpr {
         if self.p.standardise == Standardise::Global {
             self.global = Some(column_stats(&sub.history, f));
         }
+        if self.r.scale_features {
+            let h = Tensor::from_slice(&sub.history).view([n as i64, l as i64, D as i64]);
+            let (mean, std) = column_stats(&f64s(&raw_scale_features(&h)), 2);
+            self.scale_stats = Some(([mean[0], mean[1]], [std[0].max(1e-6), std[1].max(1e-6)]));
+        }
         let x = self.inputs(&sub);
+        let width = x.size()[1] as usize;
         let m = self.p.inducing_points;
         let inducing = match self.p.inducing {
-            // PCA has at most L·D components: the default (32) is capped there so that
+            // PCA has at most F components: the default (32) is capped there so that
             // short histories (ETH/UCY: L·D = 16) work without configuration.
-            Inducing::Pca => pca_inducing(&x, m.min(f)),
+            Inducing::Pca => pca_inducing_filtered(&x, m.min(width), self.r.pca_min_eigen),
             Inducing::Kmeans => {
                 let m = m.min(n);
-                let c = kmeans_inducing(&f64s(&x), f, m, self.seed, 20);
-                Tensor::from_slice(&c).view([m as i64, f as i64])
+                let c = kmeans_inducing(&f64s(&x), width, m, self.seed, 20);
+                Tensor::from_slice(&c).view([m as i64, width as i64])
             }
         };
-        // l2: median distance between standardised inputs (random pairs).
+        // l2 (and l3): median distance between inputs (random pairs), per part.
         let pairs = 2000.min(n * (n - 1) / 2).max(1);
         let a = Tensor::from_slice(&(0..pairs).map(|k| ((k * 7919) % n) as i64).collect::<Vec<_>>());
         let b = Tensor::from_slice(&(0..pairs).map(|k| ((k * 104_729 + 1) % n) as i64).collect::<Vec<_>>());
-        let dist = (x.index_select(0, &a) - x.index_select(0, &b)).square().sum_dim_intlist(1, false, Kind::Double).sqrt();
-        let l2 = dist.median().double_value(&[]).max(1e-3);
-        // l1, eps: split the residual variance per coordinate 90/10 between kernel and noise.
+        let median_dist = |x: &Tensor| {
+            let d = (x.index_select(0, &a) - x.index_select(0, &b)).square().sum_dim_intlist(1, false, Kind::Double).sqrt();
+            d.median().double_value(&[]).max(1e-3)
+        };
+        let len = if self.r.scale_features {
+            let (xa, xs) = split_scale(&x);
+            Lengths { l2: median_dist(&xa), l3: Some(median_dist(&xs)) }
+        } else {
+            Lengths { l2: median_dist(&x), l3: None }
+        };
+        // l1, eps from the residual variance per coordinate (`init_scales`).
         let p = if self.p.per_step { j } else { 1 };
         let mut var = vec![0.0; p];
         for r in res.chunks_exact(j * D) {
@@ -451,19 +774,15 @@ impl Gpr {
             }
         }
         let per = if p == 1 { (n * j) as f64 } else { n as f64 };
-        let r_mean = (sq_dist(&x, &inducing) / (-2.0 * l2 * l2)).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
+        let r_mean = log_r_fixed(&x, &inducing, len).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
         let floor = self.p.param_floor;
+        let (l1_init, eps_init) = self.init_scales(&var, per, r_mean);
         let mut vs = nn::VarStore::new(self.vs.device());
         let init = |vals: Vec<f64>| Tensor::from_slice(&vals);
-        let raw_l1 = vs.root().var_copy(
-            "raw_l1",
-            &init(var.iter().map(|v| inv_positive((0.9 * v / per / r_mean).sqrt().max(2.0 * floor), floor)).collect()),
-        );
-        let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(l2, floor)]));
-        let raw_eps = vs.root().var_copy(
-            "raw_eps",
-            &init(var.iter().map(|v| inv_positive((0.1 * v / per).sqrt().max(2.0 * floor), floor)).collect()),
-        );
+        let raw_l1 = vs.root().var_copy("raw_l1", &init(l1_init));
+        let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(len.l2, floor)]));
+        let raw_eps = vs.root().var_copy("raw_eps", &init(eps_init));
+        let raw_l3 = len.l3.map(|l3| vs.root().var_copy("raw_l3", &init(vec![inv_positive(l3, floor)])));
         // Variables are created as f32; the kernel works in f64 (converted in place, so
         // the handles above stay valid).
         vs.double();
@@ -472,26 +791,45 @@ impl Gpr {
             raw_l1,
             raw_l2,
             raw_eps,
+            raw_l3,
             inducing: inducing.to_device(self.vs.device()),
             floor,
+            variant: self.p.variant,
+            reduction: self.r.l2_reduction,
+            var_floor: self.p.variance_floor,
+            relative_floor: self.r.relative_floor,
+            jitter: Cell::new(0.0),
         });
         self.initial = self.kernel.as_ref().map(GprKernel::values);
         self.cache.replace(None);
         Ok(())
     }
 
-    /// Minimise L2 over the kernel parameters alone (base model fixed).
-    fn optimise(&mut self, train: &Trajectories, residuals: &[f64]) -> PluginResult<()> {
+    /// Raw initial (l1, sigma_eps) per variance group from the residual variance per
+    /// coordinate `var[k] / per`: 90 % kernel, 10 % noise. The paper's v_i scales l1²
+    /// by the mean kernel value r_mean; the consistent variance tends to l1² + eps²
+    /// away from the inducing points.
+    fn init_scales(&self, var: &[f64], per: f64, r_mean: f64) -> (Vec<f64>, Vec<f64>) {
+        let floor = self.p.param_floor;
+        let r = if self.p.variant == Variant::Paper { r_mean } else { 1.0 };
+        let l1 = var.iter().map(|v| inv_positive((0.9 * v / per / r).sqrt().max(2.0 * floor), floor)).collect();
+        let eps = var.iter().map(|v| inv_positive((0.1 * v / per).sqrt().max(2.0 * floor), floor)).collect();
+        (l1, eps)
+    }
+
+    /// Minimise L2 over the kernel parameters alone (base model fixed), on `data`'s
+    /// residuals.
+    fn optimise(&mut self, data: &Trajectories, residuals: &[f64]) -> PluginResult<()> {
         let Some(k) = &self.kernel else { return Ok(()) };
         if self.p.fit_steps == 0 {
             return Ok(());
         }
-        let n_all = train.len();
+        let n_all = data.len();
         let n = n_all.min(self.p.fit_samples);
         let idx: Vec<usize> = (0..n).map(|i| i * n_all / n).collect();
-        let sub = train.select(&idx);
+        let sub = data.select(&idx);
         let x = self.inputs(&sub);
-        let (j, b) = (train.pred_len, self.p.fit_batch.min(n));
+        let (j, b) = (data.pred_len, self.p.fit_batch.min(n));
         let res: Vec<f64> = idx.iter().flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied()).collect();
         let e = Tensor::from_slice(&res)
             .view([n as i64, j as i64, D as i64])
@@ -503,7 +841,7 @@ impl Gpr {
             let ids = Tensor::from_slice(&(0..b).map(|t| ((start + t) % n) as i64).collect::<Vec<_>>())
                 .to_device(self.vs.device());
             start = (start + b) % n;
-            let loss = k.loss(&x.index_select(0, &ids), &e.index_select(0, &ids));
+            let loss = k.loss(&x.index_select(0, &ids), &e.index_select(0, &ids))?;
             opt.backward_step(&loss);
         }
         self.cache.replace(None);
@@ -518,21 +856,71 @@ impl Gpr {
             .ok_or_else(|| PluginError::runtime("gpr: sigma requested before fit"))?;
         let _g = tch::no_grad_guard();
         let (l1, eps) = (k.l1().detach(), k.eps().detach());
-        let l2 = k.l2().double_value(&[0]);
+        let len = k.lengths();
         let now = k.values();
-        let stale = self.cache.borrow().as_ref().is_none_or(|(vals, _)| *vals != now);
+        let stale = self.cache.borrow().as_ref().is_none_or(|(vals, _, _)| *vals != now);
         if stale {
-            let chol = factor(&k.inducing, &l1, l2, &eps)?;
-            self.cache.replace(Some((now, chol)));
+            let (chol, jitter) = factor(&k.inducing, &l1, len, &eps)?;
+            self.cache.replace(Some((now, chol, jitter)));
         }
         let cache = self.cache.borrow();
         let chol = &cache.as_ref().expect("factor cached above").1;
-        let var = variance_with(chol, x, &k.inducing, &l1, l2, self.p.variance_floor);
-        Ok(if self.p.predictive_noise {
+        let var = if k.relative_floor > 0.0 {
+            k.clamp(posterior_variance(chol, x, &k.inducing, &l1, len).transpose(0, 1), &l1).contiguous()
+        } else {
+            variance_with(chol, x, &k.inducing, &l1, len, self.p.variance_floor)
+        };
+        Ok(if self.r.predictive_noise {
             var + eps.square().unsqueeze(0)
         } else {
             var
         })
+    }
+
+    /// The fit report: trained parameters, the jitter used, and how raw sigma fits the
+    /// validation residuals (z = e / sigma per coordinate: E z² = 1 and 68.3 % of
+    /// |z| ≤ 1 for a calibrated Gaussian sigma; box coverage at q = 1).
+    fn measure(&mut self, val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+        let Some(k) = &self.kernel else { return Ok(()) };
+        let mean = |t: Tensor| t.mean(Kind::Double).double_value(&[]);
+        let mut r = vec![
+            ("l1".to_string(), mean(k.l1())),
+            ("l2".to_string(), mean(k.l2())),
+            ("sigma_eps".to_string(), mean(k.eps())),
+            ("inducing_points".to_string(), k.inducing.size()[0] as f64),
+            ("jitter_train".to_string(), k.jitter.get()),
+        ];
+        if let Some(l3) = k.l3() {
+            r.push(("l3".to_string(), mean(l3)));
+        }
+        if !val.is_empty() {
+            let preds = model.predict(val)?;
+            let sigma = self.sigma(val, &preds)?.expect("gpr always gives sigma");
+            let res = top_mode_residuals(val, &preds);
+            let jd = val.pred_len * D;
+            let (mut z2, mut inside, mut boxed) = (0.0, 0usize, 0usize);
+            for (i, e) in res.chunks_exact(jd).enumerate() {
+                let s = sigma.of(i);
+                let mut all = true;
+                for (c, v) in e.iter().enumerate() {
+                    let sd = if s.len() == 1 { s[0] } else { s[c / D] };
+                    let z = v / sd;
+                    z2 += z * z;
+                    inside += usize::from(z.abs() <= 1.0);
+                    all &= z.abs() <= 1.0;
+                }
+                boxed += usize::from(all);
+            }
+            let coords = res.len().max(1) as f64;
+            r.push(("val_z2_mean".to_string(), z2 / coords));
+            r.push(("val_cover_1sigma".to_string(), inside as f64 / coords));
+            r.push(("val_box_cover_q1".to_string(), boxed as f64 / val.len() as f64));
+        }
+        if let Some((_, _, jitter)) = self.cache.borrow().as_ref() {
+            r.push(("jitter_test".to_string(), *jitter));
+        }
+        self.report = r;
+        Ok(())
     }
 }
 
@@ -549,7 +937,7 @@ pub fn top_mode_residuals(data: &Trajectories, preds: &Predictions) -> Vec<f64> 
 /// Residuals of a plain constant-velocity extrapolation (last displacement): the scale
 /// that initialises l1 and sigma_eps before joint training, when the base model is
 /// not trained yet.
-fn naive_residuals(train: &Trajectories) -> Vec<f64> {
+pub(crate) fn naive_residuals(train: &Trajectories) -> Vec<f64> {
     let mut out = Vec::with_capacity(train.future.len());
     for i in 0..train.len() {
         let h = train.history_of(i);
@@ -576,7 +964,7 @@ impl JointLoss for Gpr {
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
         Gpr::prepare(self, train, &naive_residuals(train))
     }
-    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+    fn loss(&self, batch: &Batch, top: &Tensor, fwd: &Forward) -> PluginResult<Tensor> {
         let k = self
             .kernel
             .as_ref()
@@ -585,18 +973,25 @@ impl JointLoss for Gpr {
             .future
             .as_ref()
             .ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
-        // e = y − f(x) keeps the graph of `top`: L2's gradient reaches the base model.
-        Ok(k.loss(&self.batch_inputs(&batch.history), &(future - top)))
+        // e = y − f(x) keeps the graph of the mode `model_grad` names: L2's gradient
+        // reaches the base model there.
+        let e = routed_residual(self.r.model_grad, future, top, fwd);
+        k.loss(&self.batch_inputs(&batch.history), &e)
     }
     fn finish(&mut self) -> PluginResult<()> {
         self.cache.replace(None);
         Ok(())
     }
+    fn optimiser(&self) -> JointOptimiser {
+        match self.r.optimiser {
+            KernelOptimiser::Shared => JointOptimiser::Shared,
+            KernelOptimiser::Own => JointOptimiser::Own { lr: self.r.kernel_lr },
+        }
+    }
 }
 
 impl Estimator for Gpr {
-
-    fn fit(&mut self, train: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+    fn fit(&mut self, train: &Trajectories, val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
         let trained = match (&self.kernel, &self.initial) {
             (Some(k), Some(init)) => k.values() != *init,
             _ => false,
@@ -604,12 +999,17 @@ impl Estimator for Gpr {
         if trained {
             // Trained jointly with the base model (or loaded from its checkpoint).
             self.cache.replace(None);
-            return Ok(());
+        } else {
+            let preds = model.predict(train)?;
+            let res = top_mode_residuals(train, &preds);
+            self.prepare(train, &res)?;
+            self.optimise(train, &res)?;
         }
-        let preds = model.predict(train)?;
-        let res = top_mode_residuals(train, &preds);
-        self.prepare(train, &res)?;
-        self.optimise(train, &res)
+        if self.r.refit == Refit::Validation && !val.is_empty() {
+            let res = top_mode_residuals(val, &model.predict(val)?);
+            self.optimise(val, &res)?;
+        }
+        self.measure(val, model)
     }
 
     fn sigma(&self, data: &Trajectories, _preds: &Predictions) -> PluginResult<Option<Sigmas>> {
@@ -620,13 +1020,17 @@ impl Estimator for Gpr {
             values: f64s(&var.sqrt()),
         }))
     }
+
+    fn fit_report(&self) -> Vec<(String, f64)> {
+        self.report.clone()
+    }
 }
+
 impl TorchEstimator for Gpr {
     fn joint(&mut self) -> Option<&mut dyn JointLoss> {
         Some(self)
     }
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -803,8 +1207,9 @@ mod tests {
     fn paper_variant_sigma_is_unchanged_bit_for_bit() {
         tch::set_num_threads(1);
         let (train, test) = (golden_data(600), golden_data(50));
-        let mut g = Gpr::new(Params::default(), 3);
-        g.fit(&train, &Stay).unwrap();
+        let paper = Params { variant: Variant::Paper, ..Params::default() };
+        let mut g = Gpr::new(paper, 3);
+        g.fit(&train, &golden_data(0), &Stay).unwrap();
         let s = g.sigma(&test, &Stay.predict(&test).unwrap()).unwrap().unwrap();
         println!("golden {:#x} first {:?}", fnv(&s.values), &s.values[..3]);
         assert_eq!(fnv(&s.values), GOLDEN_PAPER_SIGMA);

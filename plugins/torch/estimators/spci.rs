@@ -3,25 +3,43 @@
 //! stream order, by log-linear regression trained with the Gaussian NLL.
 //!
 //! * Magnitude of a step: r = sqrt(mean over the J×2 coordinates of e²), e = y − f(x)
-//!   of the top mode; features are r / r̄ (r̄: the training mean) for the last `window`
-//!   steps, padded with 1 (the training mean) until enough outcomes have been seen.
-//! * sigma_t = r̄ · (softplus(a + b · features) + floor); fitted on the training stream
-//!   (in its time order) by minimising Σ_t [e_t·e_t / (2 sigma_t²) + JD log sigma_t].
-//! * Strictly causal: the pipeline asks [`OnlineEstimator::next_sigma`] for step t
-//!   before passing step t's residual to `observe`, so sigma_t depends on outcomes of
-//!   steps < t only. The window carries over from training to validation to test,
-//!   which are consecutive in time.
-use cuqds_contract_torch::torch_error;
-use cuqds_contract_torch::TorchEstimator;
+//!   of the top mode; features are r / r̄ (r̄: the mean magnitude of the stream the
+//!   head is fitted on) for the last `window` steps, newest first, padded with 1 until
+//!   enough outcomes have been seen.
+//! * sigma_t = r̄ · (softplus(a + b · features) + floor), fitted by minimising
+//!   Σ_t [e_t·e_t / (2 sigma_t²) + JD log sigma_t].
+//! * Post-hoc (`joint: false`), after the base model is trained, on the residuals of
+//!   `fit_on`: `validation` (default) — the held-out stream, in its time order, whose
+//!   window starts from the last training steps; there the window's weights can learn
+//!   how the error follows recent errors, which i.i.d. in-sample training residuals do
+//!   not teach (their weights go to ~0) — or `train`, the training stream (the
+//!   estimator before issue 12).
+//! * Jointly (`joint: true`, the paper's comparison: "an additional module whose
+//!   structure is the same as the estimator in SPCI … and the KLD loss term"): the
+//!   head's NLL is the joint loss L2, its residual keeps the base model's graph, so
+//!   w2·L2 trains the base model too. Features come from the training stream as the
+//!   trainer feeds it: sample i of a minibatch sees the magnitudes of the `window`
+//!   training samples fed before it (detached), the earlier minibatches' last ones
+//!   included — causal in training order. Only steps with gradient (training, not the
+//!   trainer's validation loss) advance that window.
+//! * Strictly causal at test: the pipeline asks [`OnlineEstimator::next_sigma`] for
+//!   step t before passing step t's residual to `observe`, so sigma_t depends on
+//!   outcomes of steps < t only. The window carries over from training to validation
+//!   to test, which are consecutive in time.
 use cuqds_contract::{
-    defaults, BaseModel, Estimator, OnlineEstimator, Plugin, PluginResult, Predictions, Sigmas, Stage, Trajectories,
+    defaults, BaseModel, Estimator, OnlineEstimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Stage,
+    Trajectories, D,
 };
+use cuqds_contract_torch::torch_error;
+use cuqds_contract_torch::train::{Batch, Forward, JointLoss};
+use cuqds_contract_torch::TorchEstimator;
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 use std::collections::VecDeque;
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
-    summary: "SPCI baseline: sigma_t from the last w residual magnitudes (causal), Gaussian-NLL trained",
+    summary: "SPCI baseline: sigma_t from the last w residual magnitudes (causal), Gaussian-NLL trained (post-hoc or joint)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -34,16 +52,29 @@ pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
     },
 };
 
+/// The stream a post-hoc fit uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitOn {
+    Train,
+    Validation,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
     /// w: past residual magnitudes used as features.
     pub window: usize,
-    /// Full-batch Adam steps on the training stream.
+    /// Full-batch Adam steps of a post-hoc fit.
     pub steps: usize,
     pub lr: f64,
-    /// Relative floor of sigma (in units of the training mean magnitude).
+    /// Relative floor of sigma (in units of the mean magnitude r̄).
     pub floor: f64,
+    /// Train the head with the base model under the Gaussian-NLL ("KLD") term.
+    pub joint: bool,
+    /// The residuals of a post-hoc fit (also used when `joint` cannot apply: a frozen
+    /// model or w2 = 0).
+    pub fit_on: FitOn,
 }
 
 impl Default for Params {
@@ -53,18 +84,34 @@ impl Default for Params {
             steps: 300,
             lr: 0.05,
             floor: 1e-3,
+            joint: false,
+            fit_on: FitOn::Validation,
         }
     }
 }
 
+/// The head's variables in joint training (f64, in `SpciEstimator::vs`), and its
+/// training-order window.
+struct JointHead {
+    bias: Tensor,
+    weights: Tensor,
+    /// Values right after `prepare`: unchanged at `fit` means not trained jointly.
+    initial: Vec<f64>,
+    /// The last `window` training magnitudes / r̄ fed to `loss`, newest last.
+    window: RefCell<VecDeque<f64>>,
+}
+
 pub struct SpciEstimator {
     p: Params,
-    /// Training mean magnitude r̄.
+    /// Mean magnitude r̄ of the fitted stream.
     scale: f64,
     bias: f64,
     weights: Vec<f64>,
     /// The last `window` magnitudes / r̄, newest last.
     recent: VecDeque<f64>,
+    /// The joint head's var store (empty until `prepare`).
+    vs: nn::VarStore,
+    head: Option<JointHead>,
 }
 
 /// RMS of a residual over its coordinates.
@@ -80,6 +127,31 @@ fn softplus(z: f64) -> f64 {
     }
 }
 
+/// softplus(z0) = 1: the head starts at sigma = r̄.
+fn initial_bias() -> f64 {
+    (1f64.exp() - 1.0).ln()
+}
+
+/// Causal feature rows `[n, w]` (newest first) for a stream of magnitudes / r̄ that
+/// follows `before` (newest last), padded with 1.
+fn causal_features(before: &[f64], stream: &[f64], w: usize) -> Vec<f64> {
+    let all: Vec<f64> = before.iter().chain(stream).copied().collect();
+    let start = before.len();
+    let mut x = Vec::with_capacity(stream.len() * w);
+    for t in 0..stream.len() {
+        let now = start + t;
+        for k in 0..w {
+            x.push(if now > k { all[now - 1 - k] } else { 1.0 });
+        }
+    }
+    x
+}
+
+/// The NLL Σ-per-sample mean of e² (`sq` `[n]`, in units of r̄²) under sigma `[n]`.
+fn nll(sq: &Tensor, sigma: &Tensor, jd: usize) -> Tensor {
+    (sq / (sigma.square() * 2.0) + sigma.log() * jd as f64).mean(Kind::Double)
+}
+
 impl SpciEstimator {
     pub fn new(p: Params) -> Self {
         Self {
@@ -88,6 +160,8 @@ impl SpciEstimator {
             scale: 1.0,
             bias: 0.0,
             recent: VecDeque::new(),
+            vs: nn::VarStore::new(Device::Cpu),
+            head: None,
         }
     }
 
@@ -117,44 +191,121 @@ impl SpciEstimator {
         let z = self.bias + self.features().iter().zip(&self.weights).map(|(f, w)| f * w).sum::<f64>();
         self.scale * (softplus(z) + self.p.floor)
     }
-}
 
-impl Estimator for SpciEstimator {
-    fn fit(&mut self, train: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
-        let preds = model.predict(train)?;
-        let res = super::gpr::top_mode_residuals(train, &preds);
-        let jd = train.pred_len * cuqds_contract::D;
-        let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
+    /// Fit the head post hoc on `stream`'s residuals (magnitudes `mags`, squared norms
+    /// `sq`), whose window starts from `before` (raw magnitudes, newest last).
+    fn fit_head(&mut self, before: &[f64], mags: &[f64], sq: &[f64], jd: usize) -> PluginResult<()> {
         let n = mags.len();
         self.scale = (mags.iter().sum::<f64>() / n.max(1) as f64).max(1e-9);
-        self.recent.clear();
-        // Causal feature rows for the training stream itself.
         let w = self.p.window;
-        let mut x = Vec::with_capacity(n * w);
-        for t in 0..n {
-            for k in 0..w {
-                x.push(if t > k { mags[t - 1 - k] / self.scale } else { 1.0 });
-            }
-        }
-        let sq: Vec<f64> = res.chunks_exact(jd).map(|e| e.iter().map(|v| v * v).sum::<f64>()).collect();
+        let norm = |m: &[f64]| m.iter().map(|v| v / self.scale).collect::<Vec<_>>();
+        let x = causal_features(&norm(before), &norm(mags), w);
         let xt = Tensor::from_slice(&x).view([n as i64, w as i64]);
-        let st = Tensor::from_slice(&sq) / (self.scale * self.scale);
+        let st = Tensor::from_slice(sq) / (self.scale * self.scale);
         let mut vs = nn::VarStore::new(Device::Cpu);
-        // Start at sigma = r̄ (softplus(z0) = 1) with zero weights.
-        let b = vs.root().var_copy("bias", &Tensor::from_slice(&[(1f64.exp() - 1.0).ln()]));
+        let b = vs.root().var_copy("bias", &Tensor::from_slice(&[initial_bias()]));
         let wt = vs.root().var_copy("weights", &Tensor::zeros([w as i64], (Kind::Double, Device::Cpu)));
         // Variables are created as f32; converting in place keeps the handles valid.
         vs.double();
         let mut opt = nn::Adam::default().build(&vs, self.p.lr).map_err(torch_error)?;
         for _ in 0..self.p.steps {
             let sigma = (xt.matmul(&wt) + &b).softplus() + self.p.floor;
-            let nll = (&st / (sigma.square() * 2.0) + sigma.log() * jd as f64).mean(Kind::Double);
-            opt.backward_step(&nll);
+            opt.backward_step(&nll(&st, &sigma, jd));
         }
         self.bias = b.double_value(&[0]);
         self.weights = Vec::<f64>::try_from(wt.detach()).unwrap_or_else(|_| vec![0.0; w]);
+        Ok(())
+    }
+
+    /// Whether joint training changed the head (it was trained, or loaded trained).
+    fn trained_jointly(&self) -> bool {
+        self.head.as_ref().is_some_and(|h| {
+            let mut now = Vec::<f64>::try_from(h.bias.detach()).unwrap_or_default();
+            now.extend(Vec::<f64>::try_from(h.weights.detach()).unwrap_or_default());
+            now != h.initial
+        })
+    }
+
+    /// sigma `[B]` (in units of r̄) of a training minibatch with magnitudes / r̄ `mags`
+    /// `[B]` (detached), each sample seeing the `window` magnitudes fed before it.
+    fn batch_sigma(&self, head: &JointHead, mags: &[f64]) -> Tensor {
+        let w = self.p.window;
+        let before: Vec<f64> = head.window.borrow().iter().copied().collect();
+        let x = causal_features(&before, mags, w);
+        let xt = Tensor::from_slice(&x).view([mags.len() as i64, w as i64]).to_device(head.weights.device());
+        (xt.matmul(&head.weights) + &head.bias).softplus() + self.p.floor
+    }
+}
+
+fn squared_norms(res: &[f64], jd: usize) -> Vec<f64> {
+    res.chunks_exact(jd).map(|e| e.iter().map(|v| v * v).sum::<f64>()).collect()
+}
+
+impl JointLoss for SpciEstimator {
+    fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+    fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
+        // r̄ before any training: the magnitude of a constant-velocity extrapolation.
+        let jd = train.pred_len * D;
+        let res = super::gpr::naive_residuals(train);
+        let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
+        self.scale = (mags.iter().sum::<f64>() / mags.len().max(1) as f64).max(1e-9);
+        let mut vs = nn::VarStore::new(self.vs.device());
+        let bias = vs.root().var_copy("bias", &Tensor::from_slice(&[initial_bias()]));
+        let weights = vs.root().var_copy("weights", &Tensor::zeros([self.p.window as i64], (Kind::Double, Device::Cpu)));
+        vs.double();
+        self.vs = vs;
+        let mut initial = vec![initial_bias()];
+        initial.extend(vec![0.0; self.p.window]);
+        self.head = Some(JointHead { bias, weights, initial, window: RefCell::new(VecDeque::new()) });
+        Ok(())
+    }
+    fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
+        let head = self.head.as_ref().ok_or_else(|| PluginError::runtime("spci: loss before prepare"))?;
+        let future = batch.future.as_ref().ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
+        // The KLD / Gaussian-NLL term on the top mode's residual, attached to the model.
+        let e = (future - top).to_kind(Kind::Double) / self.scale;
+        let sq = e.square().sum_dim_intlist(&[1i64, 2][..], false, Kind::Double); // [B]
+        let jd = (e.size()[1] * e.size()[2]) as usize;
+        let mags: Vec<f64> = Vec::<f64>::try_from((sq.detach() / jd as f64).sqrt().to_device(Device::Cpu)).map_err(torch_error)?;
+        let sigma = self.batch_sigma(head, &mags);
+        if top.requires_grad() {
+            // A training step: these outcomes are now in the past of the next batch.
+            let mut win = head.window.borrow_mut();
+            win.extend(mags.iter().copied());
+            while win.len() > self.p.window {
+                win.pop_front();
+            }
+        }
+        Ok(nll(&sq, &sigma, jd))
+    }
+}
+
+impl Estimator for SpciEstimator {
+    fn fit(&mut self, train: &Trajectories, val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+        let jd = train.pred_len * D;
+        let train_res = super::gpr::top_mode_residuals(train, &model.predict(train)?);
+        let train_mags: Vec<f64> = train_res.chunks_exact(jd).map(magnitude).collect();
+        let w = self.p.window;
+        if self.trained_jointly() {
+            let head = self.head.as_ref().expect("trained jointly");
+            self.bias = head.bias.double_value(&[0]);
+            self.weights = Vec::<f64>::try_from(head.weights.detach()).unwrap_or_else(|_| vec![0.0; w]);
+        } else if self.p.fit_on == FitOn::Validation && !val.is_empty() {
+            let res = super::gpr::top_mode_residuals(val, &model.predict(val)?);
+            let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
+            let before = &train_mags[train_mags.len().saturating_sub(w)..];
+            self.fit_head(before, &mags, &squared_norms(&res, jd), jd)?;
+        } else {
+            self.fit_head(&[], &train_mags, &squared_norms(&train_res, jd), jd)?;
+        }
         // The window carries over into the validation stream, which follows in time.
-        for &m in mags.iter().skip(n.saturating_sub(w)) {
+        self.recent.clear();
+        for &m in train_mags.iter().skip(train_mags.len().saturating_sub(w)) {
             self.push(m);
         }
         Ok(())
@@ -169,9 +320,28 @@ impl Estimator for SpciEstimator {
     fn online(&mut self) -> Option<&mut dyn OnlineEstimator> {
         Some(self)
     }
-}
-impl TorchEstimator for SpciEstimator {}
 
+    fn fit_report(&self) -> Vec<(String, f64)> {
+        let mut r = vec![
+            ("scale".to_string(), self.scale),
+            ("bias".to_string(), self.bias),
+            ("weight_sum".to_string(), self.weights.iter().sum()),
+            ("weight_newest".to_string(), self.weights.first().copied().unwrap_or(0.0)),
+        ];
+        r.push(("trained_jointly".to_string(), f64::from(u8::from(self.trained_jointly()))));
+        r
+    }
+}
+
+impl TorchEstimator for SpciEstimator {
+    fn joint(&mut self) -> Option<&mut dyn JointLoss> {
+        if self.p.joint {
+            Some(self)
+        } else {
+            None
+        }
+    }
+}
 
 impl OnlineEstimator for SpciEstimator {
     fn begin_stream(&mut self, _stage: Stage) {}
