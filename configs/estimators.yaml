@@ -28,7 +28,7 @@ train:
   lr: 0.002
   threads: 1
 matrix:
-  estimator: [none, constant, oracle, spci, direct, gpr]
+  estimator: [none, constant, oracle, spci, direct, gpr, {name: gpr, params: {variant: paper}}]
   train.w2: [1.0]
   calibrator: [none, p_control]
   include:

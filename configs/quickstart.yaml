@@ -3,10 +3,13 @@
 # Synthetic agents whose test stream drifts (observation and process noise ramp up
 # threefold, and the share of aggressive drivers grows from 10 % to 40 %). An `mlp`
 # base model (6 modes) is trained jointly with the CUQDS Gaussian-process estimator
-# (L = w1·L1 + w2·L2), and — for comparison — alone with the SPCI residual-window
-# estimator. Each is calibrated four ways: not at all, split conformal, CUQDS P-control,
-# and the SPCI quantile-forest calibrator. Watch cr_q1..cr_q4: split CP's fixed
-# threshold loses coverage as the shift grows, the online calibrators keep adapting.
+# (L = w1·L1 + w2·L2) — its default, `variant: consistent`, and the method as
+# published, `variant: paper` (docs/uq-study.md says why they differ) — and, for
+# comparison, alone with the SPCI residual-window estimator. Each is calibrated four
+# ways: not at all, split conformal, CUQDS P-control, and the SPCI quantile-forest
+# calibrator. Watch cr_q1..cr_q4: split CP's fixed threshold loses coverage as the
+# shift grows, the online calibrators keep adapting; and the interval score: at the
+# same coverage, an informative sigma gives narrower intervals.
 # About a minute on 2 cores (a re-run reuses the cached trained models).
 name: quickstart
 seed: 7
@@ -33,7 +36,7 @@ train:
   # One libtorch thread: on 2 cores more threads oversubscribe (results are identical).
   threads: 1
 matrix:
-  estimator: [gpr, spci]
+  estimator: [gpr, {name: gpr, params: {variant: paper}}, spci]
   calibrator:
     - {name: none}
     - {name: split_cp}
@@ -44,3 +47,4 @@ tables:
   - {preset: nll_cr}
   - {preset: uc}
   - {preset: cp_vs_pcontrol}
+  - {rows: [estimator], cols: [calibrator], metrics: [interval_score, sigma_rank_corr], where: {calibrator: [p_control, split_cp]}, title: "Does sigma carry information? (interval score: lower is better)"}

@@ -258,33 +258,30 @@ pub fn winner_by_fde(modes: &Tensor, future: &Tensor) -> Tensor {
     })
 }
 
-/// Which mode an estimator's L2 sends its gradient to in joint training (issue 12):
-/// the paper lets it reach the most probable mode, whose residual L2 is computed on.
+/// Which mode an estimator's L2 is computed on, and so reaches with its gradient, in
+/// joint training (issue 12). The paper uses the most probable mode, the one the
+/// interval is built around.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ModelGrad {
     /// The top mode (the paper's choice): L2 pulls it towards the conditional mean.
     Top,
-    /// The value of the top mode's residual, the gradient of the *winning* mode (the
-    /// one L1 trains, by final displacement): sigma is still fitted to the top mode's
-    /// error, but L2 moves the mode L1 moves instead of dragging the top mode.
+    /// The *winning* mode (the one L1 trains, by final displacement): L2 moves only the
+    /// mode L1 moves, so the other modes keep their spread. During training sigma then
+    /// fits the winner's error, smaller than the top mode's; an estimator that uses it
+    /// should re-fit its scale on the top mode's held-out residuals afterwards.
     Winner,
-    /// No gradient to the base model: omega is trained on the model's residuals only.
+    /// The top mode without gradient: omega is trained on the model's residuals only.
     None,
 }
 
-/// `[B, J, 2]` the residual y − top an estimator's L2 uses, with the gradient routed
-/// as `grad` says. Its value is always y − top; only where its gradient goes differs.
+/// `[B, J, 2]` the residual y − mode an estimator's L2 uses in joint training: of the
+/// top mode (`top`, attached or detached) or of the winner (see [`ModelGrad`]).
 pub fn routed_residual(grad: ModelGrad, future: &Tensor, top: &Tensor, fwd: &Forward) -> Tensor {
     match grad {
         ModelGrad::Top => future - top,
         ModelGrad::None => future - top.detach(),
-        ModelGrad::Winner => {
-            let winner = gather_mode(&fwd.modes, &winner_by_fde(&fwd.modes, future));
-            // top.detach() + (w − w.detach()): the value of top, the gradient of w.
-            let routed = top.detach() + (&winner - winner.detach());
-            future - routed
-        }
+        ModelGrad::Winner => future - gather_mode(&fwd.modes, &winner_by_fde(&fwd.modes, future)),
     }
 }
 
@@ -518,6 +515,49 @@ mod tests {
         // cross-entropy pushes the winner's logit up
         let gl = Vec::<f32>::try_from(logits.grad().view([-1])).unwrap();
         assert!(gl[1] < 0.0 && gl[0] > 0.0, "{gl:?}");
+    }
+
+    /// Two modes of one sample: mode 0 is the most probable, mode 1 ends nearer the
+    /// truth (the winner). `top` and `none` give the top mode's residual, with and
+    /// without its gradient; `winner` the winner's, whose gradient reaches only it.
+    #[test]
+    fn routed_residual_picks_the_mode_and_its_gradient() {
+        let future = Tensor::from_slice(&[0.0f32, 0.0, 2.0, 0.0]).view([1, 2, 2]);
+        let run = |grad: ModelGrad| {
+            let modes = Tensor::from_slice(&[0.0f32, 0.0, 1.0, 0.0, 5.0, 0.0, 2.5, 0.0])
+                .view([1, 2, 2, 2])
+                .set_requires_grad(true);
+            let logits = Tensor::from_slice(&[1.0f32, 0.0]).view([1, 2]);
+            let fwd = Forward {
+                modes: modes.shallow_clone(),
+                logits,
+                encoding: None,
+            };
+            let e = routed_residual(grad, &future, &fwd.top_mode(), &fwd);
+            let value = Vec::<f32>::try_from(e.view([-1])).unwrap();
+            let g = if e.requires_grad() {
+                e.square().sum(Kind::Float).backward();
+                Vec::<f32>::try_from(modes.grad().view([-1])).unwrap()
+            } else {
+                vec![0.0; 8]
+            };
+            (value, g)
+        };
+        let (v, g) = run(ModelGrad::Top);
+        assert_eq!(v, vec![0.0, 0.0, 1.0, 0.0]);
+        assert!(
+            g[..4].iter().any(|&x| x != 0.0) && g[4..].iter().all(|&x| x == 0.0),
+            "{g:?}"
+        );
+        let (v, g) = run(ModelGrad::Winner);
+        assert_eq!(v, vec![-5.0, 0.0, -0.5, 0.0]);
+        assert!(
+            g[..4].iter().all(|&x| x == 0.0) && g[4..].iter().any(|&x| x != 0.0),
+            "{g:?}"
+        );
+        let (v, g) = run(ModelGrad::None);
+        assert_eq!(v, vec![0.0, 0.0, 1.0, 0.0]);
+        assert!(g.iter().all(|&x| x == 0.0));
     }
 
     #[test]

@@ -220,7 +220,7 @@ impl Params {
         let (red, grad, refit, opt, rel, eig, scale) = match self.variant {
             Variant::Paper => (Reduction::Sum, ModelGrad::Top, Refit::None, KernelOptimiser::Shared, 0.0, 0.0, false),
             Variant::Consistent => {
-                (Reduction::Mean, ModelGrad::Winner, Refit::Validation, KernelOptimiser::Own, 1e-3, 1e-6, true)
+                (Reduction::Mean, ModelGrad::Top, Refit::Validation, KernelOptimiser::Own, 1e-3, 1e-6, true)
             }
         };
         Resolved {
@@ -1035,6 +1035,7 @@ impl TorchEstimator for Gpr {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use super::super::test_support::{golden_data, stream, Stay};
     use proptest::prelude::*;
 
     const GOLDEN_PAPER_SIGMA: u64 = 0x9323_f222_6336_5ae6;
@@ -1150,53 +1151,6 @@ mod tests {
     }
 
 
-    /// A small random-walk stream with speeds that vary by sample, and a base model
-    /// that predicts "stay at the last point": residuals grow with speed.
-    pub(crate) fn golden_data(n: usize) -> Trajectories {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let (l, j) = (8, 6);
-        let mut t = Trajectories::new(l, j, 0.1);
-        for i in 0..n {
-            let speed = 0.2 + 2.0 * rng.random::<f64>();
-            let heading = rng.random::<f64>() * 6.283;
-            let (mut x, mut y) = (0.0, 0.0);
-            for k in 0..l + j {
-                x += speed * heading.cos() + 0.1 * (rng.random::<f64>() - 0.5);
-                y += speed * heading.sin() + 0.1 * (rng.random::<f64>() - 0.5);
-                if k < l {
-                    t.history.extend([x, y]);
-                } else {
-                    t.future.extend([x, y]);
-                }
-            }
-            t.ids.push(i as u64);
-            t.scene.push(0);
-            t.timestamp.push(i as f64);
-        }
-        t.scene_names = vec!["s".into()];
-        t
-    }
-
-    /// Predicts the last observed point for every future step (one mode).
-    pub(crate) struct Stay;
-    impl BaseModel for Stay {
-        fn modes(&self) -> usize {
-            1
-        }
-        fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
-            let (l, j) = (data.obs_len, data.pred_len);
-            let mut modes = Vec::with_capacity(data.len() * j * D);
-            for i in 0..data.len() {
-                let h = data.history_of(i);
-                for _ in 0..j {
-                    modes.extend([h[(l - 1) * D], h[(l - 1) * D + 1]]);
-                }
-            }
-            Ok(Predictions { modes_per_sample: 1, pred_len: j, modes, probs: vec![1.0; data.len()] })
-        }
-    }
-
     fn fnv(values: &[f64]) -> u64 {
         values.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| (h ^ v.to_bits()).wrapping_mul(0x100_0000_01b3))
     }
@@ -1213,6 +1167,135 @@ mod tests {
         let s = g.sigma(&test, &Stay.predict(&test).unwrap()).unwrap().unwrap();
         println!("golden {:#x} first {:?}", fnv(&s.values), &s.values[..3]);
         assert_eq!(fnv(&s.values), GOLDEN_PAPER_SIGMA);
+    }
+
+    fn consistent(per_step: bool, scale: bool) -> Params {
+        Params { variant: Variant::Consistent, per_step, scale_features: Some(scale), ..Params::default() }
+    }
+
+    /// A consistent gpr prepared on `data` (not optimised) with raw parameters
+    /// overwritten by `raw` = (l1, l2, eps, l3), each broadcast to its shape.
+    fn prepared(p: Params, data: &Trajectories, raw: [f64; 4]) -> Gpr {
+        let mut g = Gpr::new(p, 1);
+        let res = top_mode_residuals(data, &Stay.predict(data).unwrap());
+        g.prepare(data, &res).unwrap();
+        let k = g.kernel.as_ref().unwrap();
+        tch::no_grad(|| {
+            let mut l3 = k.raw_l3.as_ref().map(Tensor::shallow_clone);
+            for (t, v) in [&k.raw_l1, &k.raw_l2, &k.raw_eps].into_iter().zip(raw).chain(l3.iter_mut().map(|t| (&*t, raw[3]))) {
+                let _ = t.shallow_clone().fill_(v);
+            }
+        });
+        g
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 24, rng_seed: proptest::test_runner::RngSeed::Fixed(11), ..ProptestConfig::default() })]
+
+        /// `variant: consistent` trains on the variance it predicts with: on the
+        /// training inputs, L2's v_i equals the test-time sigma² (+ sigma_eps²).
+        #[test]
+        fn consistent_training_variance_is_the_test_variance(
+            per_step in any::<bool>(), scale in any::<bool>(),
+            raw in (-3.0f64..2.0, -1.0f64..2.0, -6.0f64..0.0, -1.0f64..2.0),
+        ) {
+            let data = golden_data(120);
+            let g = prepared(consistent(per_step, scale), &data, [raw.0, raw.1, raw.2, raw.3]);
+            let x = g.inputs(&data);
+            let train = g.kernel.as_ref().unwrap().train_variance(&x).unwrap().detach();
+            let test = g.variance(&x).unwrap();
+            prop_assert_eq!(train.size(), test.size());
+            let (a, b) = (f64s(&train), f64s(&test));
+            for (u, v) in a.iter().zip(&b) {
+                prop_assert!((u - v).abs() <= 1e-9 * v.abs(), "train {u} vs test {v}");
+            }
+            // The minibatch inputs of joint training are the same features.
+            let h = Tensor::from_slice(&data.history).view([120, 8, 2]);
+            let diff = (g.batch_inputs(&h) - &x).abs().max().double_value(&[]);
+            prop_assert!(diff < 1e-9, "batch inputs differ by {diff}");
+        }
+    }
+
+    #[test]
+    fn mean_reduction_is_the_sum_per_coordinate() {
+        let data = golden_data(50);
+        let res = top_mode_residuals(&data, &Stay.predict(&data).unwrap());
+        let e = Tensor::from_slice(&res).view([50, 6, 2]);
+        for variant in [Variant::Paper, Variant::Consistent] {
+            let loss = |red| {
+                let p = Params { variant, l2_reduction: Some(red), ..Params::default() };
+                let mut g = Gpr::new(p, 1);
+                g.prepare(&data, &res).unwrap();
+                g.kernel.as_ref().unwrap().loss(&g.inputs(&data), &e).unwrap().double_value(&[])
+            };
+            let (sum, mean) = (loss(Reduction::Sum), loss(Reduction::Mean));
+            assert!((sum / 12.0 - mean).abs() <= 1e-12 * sum.abs(), "{variant:?}: {sum} / 12 vs {mean}");
+        }
+    }
+
+    #[test]
+    fn pca_cut_drops_the_components_per_sample_standardisation_zeroes() {
+        // Per-sample standardisation centres each coordinate's series: 2 of the 16
+        // covariance eigenvalues are zero, the inducing points at the centre.
+        let data = golden_data(300);
+        let res = top_mode_residuals(&data, &Stay.predict(&data).unwrap());
+        let m = |eig| {
+            let mut g = Gpr::new(Params { variant: Variant::Paper, pca_min_eigen: Some(eig), ..Params::default() }, 1);
+            g.prepare(&data, &res).unwrap();
+            g.kernel.as_ref().unwrap().inducing.size()[0]
+        };
+        assert_eq!((m(0.0), m(1e-6)), (16, 14));
+    }
+
+    /// Spearman's rho by ranks (no ties in continuous test data).
+    fn spearman(a: &[f64], b: &[f64]) -> f64 {
+        let rank = |v: &[f64]| {
+            let mut idx: Vec<usize> = (0..v.len()).collect();
+            idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+            let mut r = vec![0.0; v.len()];
+            for (k, &i) in idx.iter().enumerate() {
+                r[i] = k as f64;
+            }
+            r
+        };
+        let (ra, rb) = (rank(a), rank(b));
+        let n = a.len() as f64;
+        let m = (n - 1.0) / 2.0;
+        let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - m) * (y - m)).sum();
+        let var: f64 = ra.iter().map(|x| (x - m) * (x - m)).sum();
+        cov / var
+    }
+
+    /// What the consistent variant guarantees is the *size* of its raw sigma: fitted on
+    /// the variance it predicts with (and re-fitted on held-out residuals), E z² ≈ 1 on
+    /// new data of the same distribution; the paper's L2 leaves the test-time scale to
+    /// the initialisation (SPEC §5). Not guaranteed, and not asserted: that sigma ranks
+    /// the errors — a stationary GP's posterior variance grows where inputs are rare,
+    /// which on this stream (uniform speeds, errors ∝ speed) is the *slow* end, so
+    /// the rank correlation printed here is negative (docs/uq-study.md).
+    #[test]
+    fn consistent_variant_sigma_has_the_size_of_the_error() {
+        tch::set_num_threads(1);
+        let (train, val, test) = (stream(800, 21), stream(400, 22), stream(400, 23));
+        let preds = Stay.predict(&test).unwrap();
+        let res = top_mode_residuals(&test, &preds);
+        let err: Vec<f64> = res.chunks_exact(12).map(magnitude_of).collect();
+        let fitted = |p: Params| {
+            let mut g = Gpr::new(p, 1);
+            g.fit(&train, &val, &Stay).unwrap();
+            let s = g.sigma(&test, &preds).unwrap().unwrap().values;
+            let z2 = res.chunks_exact(12).zip(&s).map(|(e, s)| e.iter().map(|v| (v / s).powi(2)).sum::<f64>() / 12.0).sum::<f64>() / s.len() as f64;
+            (spearman(&s, &err), z2)
+        };
+        let (rho_c, z2_c) = fitted(Params { variant: Variant::Consistent, ..Params::default() });
+        let (rho_p, z2_p) = fitted(Params { variant: Variant::Paper, ..Params::default() });
+        println!("rho consistent {rho_c:.3} paper {rho_p:.3}; E z² consistent {z2_c:.3} paper {z2_p:.3}");
+        assert!((0.8..1.25).contains(&z2_c), "consistent: E z² = {z2_c}");
+        assert!(!(0.8..1.25).contains(&z2_p), "paper: E z² = {z2_p} (its scale is not fitted)");
+    }
+
+    fn magnitude_of(e: &[f64]) -> f64 {
+        (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt()
     }
 
     #[test]

@@ -355,6 +355,7 @@ impl OnlineEstimator for SpciEstimator {
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_support::{golden_data, Stay};
     use super::*;
 
     fn fitted() -> SpciEstimator {
@@ -387,6 +388,86 @@ mod tests {
             assert_eq!(base[..=t], other[..=t], "sigma_{t} saw a future outcome");
         }
         assert!(base.windows(2).any(|w| w[0] != w[1]), "sigma reacts to past outcomes");
+    }
+
+    /// A joint head prepared on the test stream, with non-zero window weights (as
+    /// joint training would leave them).
+    fn joint_head() -> SpciEstimator {
+        let mut e = SpciEstimator::new(Params { window: 5, joint: true, ..Params::default() });
+        JointLoss::prepare(&mut e, &golden_data(50)).unwrap();
+        let h = e.head.as_ref().unwrap();
+        tch::no_grad(|| {
+            let _ = h.weights.shallow_clone().copy_(&Tensor::from_slice(&[0.5f64, 0.3, 0.2, 0.1, 0.05]));
+        });
+        e
+    }
+
+    /// In joint training, sample i of a minibatch sees only the magnitudes fed before
+    /// it: changing sample k's outcome leaves sigma of samples ≤ k unchanged.
+    #[test]
+    fn joint_training_features_are_causal_in_training_order() {
+        let e = joint_head();
+        let h = e.head.as_ref().unwrap();
+        let mags: Vec<f64> = (0..12).map(|i| 0.5 + ((i * 7) % 5) as f64 / 4.0).collect();
+        let base = Vec::<f64>::try_from(e.batch_sigma(h, &mags)).unwrap();
+        for k in [0usize, 3, 11] {
+            let mut other = mags.clone();
+            other[k] += 3.0;
+            let s = Vec::<f64>::try_from(e.batch_sigma(h, &other)).unwrap();
+            assert_eq!(base[..=k], s[..=k], "sigma up to sample {k} saw its outcome");
+            if k + 1 < mags.len() {
+                assert!(s[k + 1] > base[k + 1], "the next sample sees sample {k}");
+            }
+        }
+    }
+
+    /// Only training steps (with gradient) advance the training-order window; the
+    /// trainer's validation loss (no gradient) does not.
+    #[test]
+    fn only_training_steps_advance_the_window() {
+        let e = joint_head();
+        let data = golden_data(8);
+        let batch = Batch::from_trajectories(&data, &(0..8).collect::<Vec<_>>(), Device::Cpu, true);
+        let preds = Stay.predict(&data).unwrap();
+        let top = Tensor::from_slice(&preds.modes.iter().map(|&v| v as f32).collect::<Vec<_>>()).view([8, 6, 2]);
+        let fwd = Forward { modes: top.unsqueeze(1), logits: Tensor::zeros([8, 1], (Kind::Float, Device::Cpu)), encoding: None };
+        let len = |e: &SpciEstimator| e.head.as_ref().unwrap().window.borrow().len();
+        let _ = e.loss(&batch, &top, &fwd).unwrap();
+        assert_eq!(len(&e), 0, "a loss without gradient is not a training step");
+        let top = top.set_requires_grad(true);
+        let loss = e.loss(&batch, &top, &fwd).unwrap();
+        assert!(loss.double_value(&[]).is_finite());
+        assert_eq!(len(&e), 5, "the window keeps the last `window` training magnitudes");
+        loss.backward();
+        assert!(top.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "L2 reaches the base model");
+    }
+
+    /// With `joint: true` the test stream is as causal as post hoc: `fit` takes the
+    /// jointly trained head, and sigma_t never sees the outcome of step t or later.
+    #[test]
+    fn joint_sigma_is_causal_on_the_stream() {
+        let mut e = joint_head();
+        let data = golden_data(60);
+        e.fit(&data, &golden_data(0), &Stay).unwrap();
+        assert_eq!(e.weights[0], 0.5, "fit kept the jointly trained head");
+        let outcomes: Vec<Vec<f64>> = (0..100).map(|i| vec![((i * 7919) % 13) as f64 / 3.0, 1.0]).collect();
+        let run = |obs: &[Vec<f64>]| {
+            let mut e2 = SpciEstimator { p: e.p.clone(), scale: e.scale, bias: e.bias, weights: e.weights.clone(), recent: e.recent.clone(), vs: nn::VarStore::new(Device::Cpu), head: None };
+            e2.begin_stream(Stage::Test);
+            obs.iter()
+                .map(|o| {
+                    let s = e2.next_sigma()[0];
+                    e2.observe(o);
+                    s
+                })
+                .collect::<Vec<f64>>()
+        };
+        let base = run(&outcomes);
+        for t in [0usize, 1, 50, 99] {
+            let mut shuffled = outcomes.clone();
+            shuffled[t..].reverse();
+            assert_eq!(base[..=t], run(&shuffled)[..=t], "sigma_{t} saw a future outcome");
+        }
     }
 
     #[test]
