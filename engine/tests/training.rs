@@ -391,6 +391,54 @@ fn pipeline_is_deterministic_and_reuses_the_checkpoint() {
     assert_ne!(j4["key"], j1["key"]);
 }
 
+/// A jointly trained consistent gpr (own kernel optimiser, refit on validation) logs
+/// what it fitted: the kernel parameters, the jitter, raw sigma's fit on validation.
+#[test]
+fn joint_gpr_writes_its_fit_report() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let yaml = EXPERIMENT
+        .replace(
+            "estimator: {name: constant}",
+            "estimator: {name: gpr, params: {variant: consistent}}",
+        )
+        .replace("threads: 1}", "threads: 1, w2: 1.0}");
+    let exp = parse(&yaml, "t", tmp.path()).unwrap();
+    let opts = RunOptions {
+        cache: CacheOptions {
+            dir: Some(tmp.path().join(".cache")),
+            retrain: false,
+        },
+        run_dir: Some(tmp.path().join("a")),
+    };
+    pipeline::run(&exp, &TorchBackend, &QUIET, &NoSink, 1, &opts).unwrap();
+    assert!(
+        train_json(&tmp.path().join("a"))["estimator_parameters"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
+    let text = std::fs::read_to_string(tmp.path().join("a/training/000/estimator.json")).unwrap();
+    let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for key in [
+        "l1",
+        "l2",
+        "l3",
+        "sigma_eps",
+        "val_z2_mean",
+        "val_cover_1sigma",
+    ] {
+        let v = r[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} missing: {text}"));
+        assert!(v.is_finite() && v > 0.0, "{key} = {v}");
+    }
+    assert!(r["jitter_train"].as_f64().unwrap() >= 0.0, "{text}");
+    // Re-fitted on the validation residuals by maximum likelihood: E z² near 1.
+    let z2 = r["val_z2_mean"].as_f64().unwrap();
+    assert!((0.5..2.0).contains(&z2), "val_z2_mean {z2}");
+}
+
 #[test]
 fn a_stale_checkpoint_is_rejected_not_loaded() {
     one_thread();
