@@ -22,6 +22,7 @@ matrix:
     - {name: spci, params: {fit_on: validation}}
     - direct
     - {name: gpr, params: {variant: paper}}
+    - {name: gpr, params: {variant: consistent, noise: constant}}
     - {name: gpr, params: {variant: consistent}}
   calibrator:
     - none

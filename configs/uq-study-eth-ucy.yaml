@@ -29,6 +29,7 @@ matrix:
     - {name: spci, params: {joint: true}}
     - direct
     - {name: gpr, params: {variant: paper}}
+    - {name: gpr, params: {variant: consistent, noise: constant}}
     - {name: gpr, params: {variant: consistent}}
   calibrator:
     - none

@@ -30,6 +30,12 @@
 //!   on the fixed model's training residuals. `refit: validation` then re-fits them on
 //!   the final model's validation residuals (held out from training).
 //! * `per_step`: separate (l1, sigma_eps) per future step, giving sigma_j.
+//! * `noise: scale` (consistent only; needs `scale_features`): a heteroscedastic
+//!   observation noise sigma_eps² · exp(w · s(x)) on the standardised scale features s,
+//!   w learnt from 0, in the predictive variance (training and test alike). K_MM keeps
+//!   the homoscedastic sigma_eps². The GP's posterior variance says where the inputs
+//!   are rare; this term says where the outcome is noisy, which a stationary kernel
+//!   cannot express.
 //!
 //! Options left out (`null`) take the variant's value: `variant: paper` alone is the
 //! estimator exactly as published (and as this harness had it before issue 12, pinned
@@ -67,6 +73,19 @@ pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
         if let Some(t) = p.pca_min_eigen {
             c.require("pca_min_eigen", (0.0..1.0).contains(&t), "a number in [0, 1)", t);
         }
+        let r = p.resolved();
+        c.require(
+            "noise",
+            r.noise == Noise::Constant || r.scale_features,
+            "`constant` unless `scale_features: true` (`scale` reads the scale features)",
+            "scale",
+        );
+        c.require(
+            "noise",
+            r.noise == Noise::Constant || p.variant == Variant::Consistent,
+            "`constant` with `variant: paper` (its L2 has no place for it)",
+            "scale",
+        );
         c.finish()?;
         Ok(Box::new(Gpr::new(p, ctx.seed)))
     },
@@ -167,6 +186,19 @@ pub struct Params {
     /// Drop PCA components whose eigenvalue is below this share of the largest.
     pub pca_min_eigen: Option<f64>,
     pub scale_features: Option<bool>,
+    /// The observation noise: `constant` sigma_eps², or `scale`, sigma_eps² ·
+    /// exp(w · s(x)) on the standardised scale features s (needs `scale_features`).
+    pub noise: Option<Noise>,
+}
+
+/// The noise term of the predictive variance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Noise {
+    /// One sigma_eps² (per future step with `per_step`), the paper's.
+    Constant,
+    /// Heteroscedastic: sigma_eps² · exp(w · s(x)), w learnt (starts at 0).
+    Scale,
 }
 
 impl Default for Params {
@@ -193,6 +225,7 @@ impl Default for Params {
             relative_floor: None,
             pca_min_eigen: None,
             scale_features: None,
+            noise: None,
         }
     }
 }
@@ -208,6 +241,7 @@ pub struct Resolved {
     pub relative_floor: f64,
     pub pca_min_eigen: f64,
     pub scale_features: bool,
+    pub noise: Noise,
     /// sigma_eps² is part of the test-time variance.
     pub predictive_noise: bool,
 }
@@ -232,10 +266,22 @@ impl Params {
             relative_floor: self.relative_floor.unwrap_or(rel),
             pca_min_eigen: self.pca_min_eigen.unwrap_or(eig),
             scale_features: self.scale_features.unwrap_or(scale),
+            // The heteroscedastic noise reads the scale features: without them the
+            // consistent default falls back to a constant noise.
+            noise: self.noise.unwrap_or(
+                if self.variant == Variant::Consistent && self.scale_features.unwrap_or(scale) {
+                    NOISE_CONSISTENT
+                } else {
+                    Noise::Constant
+                },
+            ),
             predictive_noise: self.predictive_noise || self.variant == Variant::Consistent,
         }
     }
 }
+
+/// `variant: consistent`'s noise model (the study's choice).
+const NOISE_CONSISTENT: Noise = Noise::Scale;
 
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 /// Offset inside the log of the scale features (metres per step).
@@ -502,6 +548,8 @@ pub struct GprKernel {
     raw_eps: Tensor,
     /// The scale features' lengthscale (only with `scale_features`).
     raw_l3: Option<Tensor>,
+    /// w of the heteroscedastic noise (only with `noise: scale`).
+    noise_w: Option<Tensor>,
     pub inducing: Tensor,
     floor: f64,
     variant: Variant,
@@ -525,6 +573,15 @@ impl GprKernel {
     }
     pub fn l3(&self) -> Option<Tensor> {
         self.raw_l3.as_ref().map(|r| r.softplus() + self.floor)
+    }
+
+    /// The noise variance `[B, P]` at inputs `x`: sigma_eps² or sigma_eps² exp(w · s).
+    pub fn noise(&self, x: &Tensor) -> Tensor {
+        let e2 = self.eps().square().unsqueeze(0);
+        match &self.noise_w {
+            None => e2,
+            Some(w) => e2 * split_scale(x).1.matmul(w).exp().unsqueeze(1),
+        }
     }
 
     fn lengths(&self) -> Lengths {
@@ -573,7 +630,7 @@ impl GprKernel {
         let k_mx = self.log_r(x, v).exp().transpose(0, 1).unsqueeze(0) * &l1sq; // [P, M, B]
         let w = chol.linalg_solve_triangular(&k_mx, false, true, false);
         let var = l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double); // [P, B]
-        Ok(self.clamp(var.transpose(0, 1), &l1) + eps.square().unsqueeze(0))
+        Ok(self.clamp(var.transpose(0, 1), &l1) + self.noise(x))
     }
 
     /// The paper's v_i = l1² mean_j r(x_i, v_j) + sigma_eps², `[B, P]`.
@@ -611,7 +668,7 @@ impl GprKernel {
         let mut v = f64s(&self.raw_l1);
         v.extend(f64s(&self.raw_l2));
         v.extend(f64s(&self.raw_eps));
-        if let Some(r) = &self.raw_l3 {
+        for r in self.raw_l3.iter().chain(&self.noise_w) {
             v.extend(f64s(r));
         }
         v
@@ -783,6 +840,8 @@ impl Gpr {
         let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(len.l2, floor)]));
         let raw_eps = vs.root().var_copy("raw_eps", &init(eps_init));
         let raw_l3 = len.l3.map(|l3| vs.root().var_copy("raw_l3", &init(vec![inv_positive(l3, floor)])));
+        // w = 0: the noise starts homoscedastic.
+        let noise_w = (self.r.noise == Noise::Scale && self.r.scale_features).then(|| vs.root().var_copy("noise_w", &init(vec![0.0, 0.0])));
         // Variables are created as f32; the kernel works in f64 (converted in place, so
         // the handles above stay valid).
         vs.double();
@@ -792,6 +851,7 @@ impl Gpr {
             raw_l2,
             raw_eps,
             raw_l3,
+            noise_w,
             inducing: inducing.to_device(self.vs.device()),
             floor,
             variant: self.p.variant,
@@ -871,7 +931,11 @@ impl Gpr {
             variance_with(chol, x, &k.inducing, &l1, len, self.p.variance_floor)
         };
         Ok(if self.r.predictive_noise {
-            var + eps.square().unsqueeze(0)
+            if k.noise_w.is_some() {
+                var + k.noise(x)
+            } else {
+                var + eps.square().unsqueeze(0)
+            }
         } else {
             var
         })
@@ -892,6 +956,11 @@ impl Gpr {
         ];
         if let Some(l3) = k.l3() {
             r.push(("l3".to_string(), mean(l3)));
+        }
+        if let Some(w) = &k.noise_w {
+            let w = f64s(w);
+            r.push(("noise_w_speed".to_string(), w[0]));
+            r.push(("noise_w_roughness".to_string(), w[1]));
         }
         if !val.is_empty() {
             let preds = model.predict(val)?;
@@ -1198,9 +1267,13 @@ mod tests {
         fn consistent_training_variance_is_the_test_variance(
             per_step in any::<bool>(), scale in any::<bool>(),
             raw in (-3.0f64..2.0, -1.0f64..2.0, -6.0f64..0.0, -1.0f64..2.0),
+            w in (-1.0f64..1.0, -1.0f64..1.0),
         ) {
             let data = golden_data(120);
             let g = prepared(consistent(per_step, scale), &data, [raw.0, raw.1, raw.2, raw.3]);
+            if let Some(nw) = &g.kernel.as_ref().unwrap().noise_w {
+                tch::no_grad(|| { let _ = nw.shallow_clone().copy_(&Tensor::from_slice(&[w.0, w.1])); });
+            }
             let x = g.inputs(&data);
             let train = g.kernel.as_ref().unwrap().train_variance(&x).unwrap().detach();
             let test = g.variance(&x).unwrap();
@@ -1266,15 +1339,16 @@ mod tests {
         cov / var
     }
 
-    /// What the consistent variant guarantees is the *size* of its raw sigma: fitted on
-    /// the variance it predicts with (and re-fitted on held-out residuals), E z² ≈ 1 on
-    /// new data of the same distribution; the paper's L2 leaves the test-time scale to
-    /// the initialisation (SPEC §5). Not guaranteed, and not asserted: that sigma ranks
-    /// the errors — a stationary GP's posterior variance grows where inputs are rare,
-    /// which on this stream (uniform speeds, errors ∝ speed) is the *slow* end, so
-    /// the rank correlation printed here is negative (docs/uq-study.md).
+    /// The consistent variant fits the *size* of its raw sigma: trained on the variance
+    /// it predicts with and re-fitted on held-out residuals, E z² ≈ 1 on new data of
+    /// the same distribution, where the paper's L2 leaves the test-time scale to the
+    /// initialisation (SPEC §5). Ranking the errors is another matter: a stationary
+    /// GP's posterior variance grows where inputs are rare, which on this stream
+    /// (uniform speeds, errors ∝ speed) is the *slow* end — with `noise: constant` the
+    /// rank correlation is negative; the heteroscedastic noise on the scale features
+    /// (`noise: scale`, the consistent default) finds the speed.
     #[test]
-    fn consistent_variant_sigma_has_the_size_of_the_error() {
+    fn consistent_variant_sigma_has_the_size_and_the_ranking_of_the_error() {
         tch::set_num_threads(1);
         let (train, val, test) = (stream(800, 21), stream(400, 22), stream(400, 23));
         let preds = Stay.predict(&test).unwrap();
@@ -1287,11 +1361,16 @@ mod tests {
             let z2 = res.chunks_exact(12).zip(&s).map(|(e, s)| e.iter().map(|v| (v / s).powi(2)).sum::<f64>() / 12.0).sum::<f64>() / s.len() as f64;
             (spearman(&s, &err), z2)
         };
-        let (rho_c, z2_c) = fitted(Params { variant: Variant::Consistent, ..Params::default() });
+        let (rho_s, z2_s) = fitted(Params { variant: Variant::Consistent, ..Params::default() });
+        let (rho_c, z2_c) = fitted(Params { variant: Variant::Consistent, noise: Some(Noise::Constant), ..Params::default() });
         let (rho_p, z2_p) = fitted(Params { variant: Variant::Paper, ..Params::default() });
-        println!("rho consistent {rho_c:.3} paper {rho_p:.3}; E z² consistent {z2_c:.3} paper {z2_p:.3}");
-        assert!((0.8..1.25).contains(&z2_c), "consistent: E z² = {z2_c}");
+        println!("rho: consistent {rho_s:.3}, with constant noise {rho_c:.3}, paper {rho_p:.3}; E z²: {z2_s:.3}, {z2_c:.3}, {z2_p:.3}");
+        for z2 in [z2_s, z2_c] {
+            assert!((0.8..1.25).contains(&z2), "consistent: E z² = {z2}");
+        }
         assert!(!(0.8..1.25).contains(&z2_p), "paper: E z² = {z2_p} (its scale is not fitted)");
+        assert!(rho_s > 0.8, "consistent with heteroscedastic noise: rank correlation {rho_s}");
+        assert!(rho_c < 0.2, "the posterior variance alone does not rank these errors: {rho_c}");
     }
 
     fn magnitude_of(e: &[f64]) -> f64 {

@@ -9,11 +9,13 @@
 //! * sigma_t = r̄ · (softplus(a + b · features) + floor), fitted by minimising
 //!   Σ_t [e_t·e_t / (2 sigma_t²) + JD log sigma_t].
 //! * Post-hoc (`joint: false`), after the base model is trained, on the residuals of
-//!   `fit_on`: `validation` (default) — the held-out stream, in its time order, whose
-//!   window starts from the last training steps; there the window's weights can learn
-//!   how the error follows recent errors, which i.i.d. in-sample training residuals do
-//!   not teach (their weights go to ~0) — or `train`, the training stream (the
-//!   estimator before issue 12).
+//!   `fit_on`: `train` (default), the training stream in its time order, or
+//!   `validation`, the held-out stream in its time order, whose window starts from the
+//!   last training steps — out-of-sample residuals, from which the window's weights
+//!   could learn how the error follows recent errors. The study (docs/uq-study.md)
+//!   found `validation` worse on every dataset (interval-score skill −0.15 ± 0.09 on
+//!   the synthetic stream against −0.02 ± 0.01 for `train`; 5,000 validation steps
+//!   leave the 31 weights overfitted), hence the default.
 //! * Jointly (`joint: true`, the paper's comparison: "an additional module whose
 //!   structure is the same as the estimator in SPCI … and the KLD loss term"): the
 //!   head's NLL is the joint loss L2, its residual keeps the base model's graph, so
@@ -85,7 +87,7 @@ impl Default for Params {
             lr: 0.05,
             floor: 1e-3,
             joint: false,
-            fit_on: FitOn::Validation,
+            fit_on: FitOn::Train,
         }
     }
 }
