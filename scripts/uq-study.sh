@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rerun the uncertainty-quality study of docs/uq-study.md (issue 12): the four
 # configs/uq-study*.yaml, three seeds each, into results/<config name>/. Each run's
-# tables (mean ± std over seeds) are in results/<name>/tables.md. Roughly 25 minutes
+# tables (mean ± std over seeds) are in results/<name>/tables.md. About 15 minutes
 # on 2 cores (ETH/UCY is the longest); trained models are cached, so a re-run is fast.
 set -euo pipefail
 cd "$(dirname "$0")/.."

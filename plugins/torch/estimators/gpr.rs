@@ -25,10 +25,11 @@
 //!   - `variant: consistent` — v_i = sigma²(x_i) + sigma_eps², the very predictive
 //!     variance used at test time (with predictive noise), through a differentiable f64
 //!     Cholesky of K_MM + sigma_eps² I (+ the jitter it needs).
-//!   In joint training e keeps the base model's graph (`model_grad` says which mode the
-//!   gradient reaches); otherwise `fit` minimises L2 over the kernel parameters alone,
-//!   on the fixed model's training residuals. `refit: validation` then re-fits them on
-//!   the final model's validation residuals (held out from training).
+//! * In joint training e keeps the base model's graph (`model_grad` says which mode
+//!   L2 is computed on and reaches); otherwise `fit` minimises L2 over the kernel
+//!   parameters alone, on the fixed model's training residuals. `refit: validation`
+//!   then re-fits them on the final model's validation residuals (held out from
+//!   training).
 //! * `per_step`: separate (l1, sigma_eps) per future step, giving sigma_j.
 //! * `noise: scale` (consistent only; needs `scale_features`): a heteroscedastic
 //!   observation noise sigma_eps² · exp(w · s(x)) on the standardised scale features s,
@@ -1272,7 +1273,7 @@ mod tests {
             let data = golden_data(120);
             let g = prepared(consistent(per_step, scale), &data, [raw.0, raw.1, raw.2, raw.3]);
             if let Some(nw) = &g.kernel.as_ref().unwrap().noise_w {
-                tch::no_grad(|| { let _ = nw.shallow_clone().copy_(&Tensor::from_slice(&[w.0, w.1])); });
+                tch::no_grad(|| nw.shallow_clone().copy_(&Tensor::from_slice(&[w.0, w.1])));
             }
             let x = g.inputs(&data);
             let train = g.kernel.as_ref().unwrap().train_variance(&x).unwrap().detach();
@@ -1375,6 +1376,24 @@ mod tests {
 
     fn magnitude_of(e: &[f64]) -> f64 {
         (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn heteroscedastic_noise_needs_the_consistent_variant_and_the_scale_features() {
+        use cuqds_contract::{BuildCtx, PluginSpec};
+        let build = |yaml: &str| {
+            let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
+            let ctx = BuildCtx { path: "estimator".into(), alpha: 0.1, seed: 0, base_dir: std::path::Path::new(".") };
+            crate::ESTIMATORS.build(&spec, &ctx).err().map(|e| e.to_string())
+        };
+        assert_eq!(build("{name: gpr}"), None);
+        assert_eq!(build("{name: gpr, params: {variant: paper}}"), None);
+        // Without scale features the consistent default falls back to constant noise.
+        assert_eq!(build("{name: gpr, params: {scale_features: false}}"), None);
+        let e = build("{name: gpr, params: {scale_features: false, noise: scale}}").unwrap();
+        assert!(e.contains("estimator.params.noise") && e.contains("scale_features: true"), "{e}");
+        let e = build("{name: gpr, params: {variant: paper, scale_features: true, noise: scale}}").unwrap();
+        assert!(e.contains("estimator.params.noise") && e.contains("variant: paper"), "{e}");
     }
 
     #[test]

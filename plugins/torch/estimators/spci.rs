@@ -399,7 +399,7 @@ mod tests {
         JointLoss::prepare(&mut e, &golden_data(50)).unwrap();
         let h = e.head.as_ref().unwrap();
         tch::no_grad(|| {
-            let _ = h.weights.shallow_clone().copy_(&Tensor::from_slice(&[0.5f64, 0.3, 0.2, 0.1, 0.05]));
+            h.weights.shallow_clone().copy_(&Tensor::from_slice(&[0.5f64, 0.3, 0.2, 0.1, 0.05]));
         });
         e
     }

@@ -16,6 +16,8 @@ pub fn stream(n: usize, seed: u64) -> Trajectories {
     let mut t = Trajectories::new(l, j, 0.1);
     for i in 0..n {
         let speed = 0.2 + 2.0 * rng.random::<f64>();
+        // 6.283, not TAU: the golden sigma of the paper variant was pinned on this data.
+        #[allow(clippy::approx_constant)]
         let heading = rng.random::<f64>() * 6.283;
         let (mut x, mut y) = (0.0, 0.0);
         for k in 0..l + j {
