@@ -105,7 +105,9 @@ pub fn preset(name: &str) -> Option<Pivot> {
             filter.insert("calibrator".into(), strs(&["none", "p_control"]));
             Pivot {
                 title: "Table 3 — CR with vs without the calibrator (UC), +CUQDS".into(),
-                rows: strs(&["model"]),
+                // One row per gpr configuration (e.g. `variant: paper` next to the
+                // default), rather than their mean.
+                rows: strs(&["model", "estimator"]),
                 cols: strs(&["calibrator"]),
                 metrics: strs(&["cr"]),
                 filter,
@@ -126,7 +128,7 @@ pub fn preset(name: &str) -> Option<Pivot> {
             filter.insert("calibrator".into(), strs(&["split_cp", "p_control"]));
             Pivot {
                 title: "Table 5 — split CP vs P-control (CR), +CUQDS".into(),
-                rows: strs(&["model"]),
+                rows: strs(&["model", "estimator"]),
                 cols: strs(&["calibrator"]),
                 metrics: strs(&["cr"]),
                 filter,
@@ -518,16 +520,29 @@ mod tests {
         let t = pivot(&preset("cp_vs_pcontrol").unwrap(), &rows).unwrap();
         assert_eq!(
             t.header,
-            vec!["model", "cr [split_cp]", "cr [p_control(beta=0.1)]"]
+            vec![
+                "model",
+                "estimator",
+                "cr [split_cp]",
+                "cr [p_control(beta=0.1)]"
+            ]
         );
         assert_eq!(
             t.rows,
             vec![vec![
                 "mlp".to_string(),
+                "gpr".into(),
                 "0.7000 ± 0.1414".into(),
                 "0.9000".into()
             ]]
         );
+        // Two gpr configurations are two rows, not one mean.
+        let mut two = rows.clone();
+        two.push(row("mlp", "gpr(variant=paper)", "split_cp", "1", 0.3));
+        let t2 = pivot(&preset("cp_vs_pcontrol").unwrap(), &two).unwrap();
+        assert_eq!(t2.rows.len(), 2, "{:?}", t2.rows);
+        assert_eq!(t2.rows[1][1], "gpr(variant=paper)");
+        assert_eq!(t2.rows[1][2], "0.3000");
         assert!(t.latex().contains("\\toprule") && t.latex().contains("$\\pm$"));
         assert_eq!(t.csv().lines().count(), 2);
         // Table 4 needs a `direct` estimator: absent here, so nothing is produced.
