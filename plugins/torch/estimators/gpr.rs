@@ -796,32 +796,8 @@ impl Gpr {
             self.scale_stats = Some(([mean[0], mean[1]], [std[0].max(1e-6), std[1].max(1e-6)]));
         }
         let x = self.inputs(&sub);
-        let width = x.size()[1] as usize;
-        let m = self.p.inducing_points;
-        let inducing = match self.p.inducing {
-            // PCA has at most F components: the default (32) is capped there so that
-            // short histories (ETH/UCY: L·D = 16) work without configuration.
-            Inducing::Pca => pca_inducing_filtered(&x, m.min(width), self.r.pca_min_eigen),
-            Inducing::Kmeans => {
-                let m = m.min(n);
-                let c = kmeans_inducing(&f64s(&x), width, m, self.seed, 20);
-                Tensor::from_slice(&c).view([m as i64, width as i64])
-            }
-        };
-        // l2 (and l3): median distance between inputs (random pairs), per part.
-        let pairs = 2000.min(n * (n - 1) / 2).max(1);
-        let a = Tensor::from_slice(&(0..pairs).map(|k| ((k * 7919) % n) as i64).collect::<Vec<_>>());
-        let b = Tensor::from_slice(&(0..pairs).map(|k| ((k * 104_729 + 1) % n) as i64).collect::<Vec<_>>());
-        let median_dist = |x: &Tensor| {
-            let d = (x.index_select(0, &a) - x.index_select(0, &b)).square().sum_dim_intlist(1, false, Kind::Double).sqrt();
-            d.median().double_value(&[]).max(1e-3)
-        };
-        let len = if self.r.scale_features {
-            let (xa, xs) = split_scale(&x);
-            Lengths { l2: median_dist(&xa), l3: Some(median_dist(&xs)) }
-        } else {
-            Lengths { l2: median_dist(&x), l3: None }
-        };
+        let inducing = self.inducing_variables(&x);
+        let len = self.initial_lengths(&x);
         // l1, eps from the residual variance per coordinate (`init_scales`).
         let p = if self.p.per_step { j } else { 1 };
         let mut var = vec![0.0; p];
@@ -864,6 +840,41 @@ impl Gpr {
         self.initial = self.kernel.as_ref().map(GprKernel::values);
         self.cache.replace(None);
         Ok(())
+    }
+
+    /// The inducing variables `[M, F]` of the training inputs `x` `[n, F]`.
+    fn inducing_variables(&self, x: &Tensor) -> Tensor {
+        let (n, width) = (x.size()[0] as usize, x.size()[1] as usize);
+        let m = self.p.inducing_points;
+        match self.p.inducing {
+            // PCA has at most F components: the default (32) is capped there so that
+            // short histories (ETH/UCY: L·D = 16) work without configuration.
+            Inducing::Pca => pca_inducing_filtered(x, m.min(width), self.r.pca_min_eigen),
+            Inducing::Kmeans => {
+                let m = m.min(n);
+                let c = kmeans_inducing(&f64s(x), width, m, self.seed, 20);
+                Tensor::from_slice(&c).view([m as i64, width as i64])
+            }
+        }
+    }
+
+    /// Initial l2 (and l3): the median distance between inputs over fixed pseudo-random
+    /// pairs, per part of the input.
+    fn initial_lengths(&self, x: &Tensor) -> Lengths {
+        let n = x.size()[0] as usize;
+        let pairs = 2000.min(n * (n - 1) / 2).max(1);
+        let a = Tensor::from_slice(&(0..pairs).map(|k| ((k * 7919) % n) as i64).collect::<Vec<_>>());
+        let b = Tensor::from_slice(&(0..pairs).map(|k| ((k * 104_729 + 1) % n) as i64).collect::<Vec<_>>());
+        let median_dist = |x: &Tensor| {
+            let d = (x.index_select(0, &a) - x.index_select(0, &b)).square().sum_dim_intlist(1, false, Kind::Double).sqrt();
+            d.median().double_value(&[]).max(1e-3)
+        };
+        if self.r.scale_features {
+            let (xa, xs) = split_scale(x);
+            Lengths { l2: median_dist(&xa), l3: Some(median_dist(&xs)) }
+        } else {
+            Lengths { l2: median_dist(x), l3: None }
+        }
     }
 
     /// Raw initial (l1, sigma_eps) per variance group from the residual variance per
