@@ -128,22 +128,15 @@ fn a_crash_after_any_write_resumes_to_the_uninterrupted_summary() {
     eprintln!("fault injection: {crashes} write boundaries, each crashed and resumed");
 }
 
-const SLOW: &str = "\
-name: slow
-seed: 5
-dataset: {name: synthetic, params: {train: 300, val: 400, test: 3000}}
-model: {name: constant_velocity, params: {modes: 2}}
-matrix:
-  estimator: [{name: constant, params: {value: 1}}, {name: constant, params: {value: 2}}]
-  calibrator: [p_control, spci, split_cp]
-";
+/// Six cells, the spci ones slow: a run that can be interrupted between cells.
+const SLOW: &str = include_str!("fixtures/resumable.yaml");
 
-#[test]
-fn sigterm_stops_between_cells_and_resume_finishes() {
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = tmp.path().join("slow.yaml");
+/// Runs SLOW to the end in `<tmp>/full`, then starts it in `<tmp>/part` and waits
+/// until its first cell is complete: the interrupted run to be, and the reference.
+fn full_and_started(tmp: &Path) -> (PathBuf, PathBuf, PathBuf, std::process::Child) {
+    let cfg = tmp.join("slow.yaml");
     std::fs::write(&cfg, SLOW).unwrap();
-    let (full, part) = (tmp.path().join("full"), tmp.path().join("part"));
+    let (full, part) = (tmp.join("full"), tmp.join("part"));
     assert!(run(&cfg, &full, false, None).status.success());
     let child = Command::new(env!("CARGO_BIN_EXE_cuqds"))
         .args([
@@ -162,6 +155,40 @@ fn sigterm_stops_between_cells_and_resume_finishes() {
     while !first.exists() && t0.elapsed().as_secs() < 60 {
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
+    assert!(
+        first.exists(),
+        "the first cell finished before the interruption"
+    );
+    (cfg, full, part, child)
+}
+
+/// After the interruption: no summary yet, every file under a final name complete,
+/// and `--resume` finishes with the uninterrupted run's summary, byte for byte.
+fn resumes_to_the_full_summary(cfg: &Path, full: &Path, part: &Path, why: &str) {
+    assert!(
+        !part.join("summary.json").exists(),
+        "stopped before the end: {why}"
+    );
+    let files = final_files(part);
+    assert!(
+        files.iter().any(|f| f.ends_with("result.json")),
+        "{files:?}"
+    );
+    for f in files {
+        assert_complete(&f);
+    }
+    let o = run(cfg, part, true, None);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read(full.join("summary.json")).unwrap(),
+        std::fs::read(part.join("summary.json")).unwrap()
+    );
+}
+
+#[test]
+fn sigterm_stops_between_cells_and_resume_finishes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (cfg, full, part, child) = full_and_started(tmp.path());
     // The launcher execs the engine: the pid is the engine's.
     let kill = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
@@ -175,24 +202,18 @@ fn sigterm_stops_between_cells_and_resume_finishes() {
         err.contains("interrupted by signal 15") && err.contains("cell(s) complete"),
         "{err}"
     );
-    assert!(
-        !part.join("summary.json").exists(),
-        "stopped before the end: {err}"
-    );
-    let files = final_files(&part);
-    assert!(
-        files.iter().any(|f| f.ends_with("result.json")),
-        "{files:?}"
-    );
-    for f in files {
-        assert_complete(&f);
-    }
-    let o = run(&cfg, &part, true, None);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(
-        std::fs::read(full.join("summary.json")).unwrap(),
-        std::fs::read(part.join("summary.json")).unwrap()
-    );
+    resumes_to_the_full_summary(&cfg, &full, &part, &err);
+}
+
+/// SIGKILL gives the run no chance to stop cleanly: what was complete survives and
+/// `--resume` finishes the rest.
+#[test]
+fn killed_run_resumes_to_the_same_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (cfg, full, part, mut child) = full_and_started(tmp.path());
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    resumes_to_the_full_summary(&cfg, &full, &part, "killed (the spci cells are slow)");
 }
 
 /// A full disk: the run fails with exit 1 and an error that names the file it was

@@ -266,69 +266,8 @@ fn cli_exit_codes_and_messages() {
     );
 }
 
-const RESUMABLE: &str = "\
-name: resumable
-seed: 5
-dataset: {name: synthetic, params: {train: 300, val: 400, test: 3000}}
-model: {name: constant_velocity, params: {modes: 2}}
-matrix:
-  estimator: [{name: constant, params: {value: 1}}, {name: constant, params: {value: 2}}]
-  calibrator: [p_control, spci, split_cp]
-";
-
-#[test]
-fn killed_run_resumes_to_the_same_summary() {
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = tmp.path().join("resumable.yaml");
-    std::fs::write(&cfg, RESUMABLE).unwrap();
-    let (full, part) = (tmp.path().join("full"), tmp.path().join("part"));
-    let o = cuqds(&[
-        "run",
-        cfg.to_str().unwrap(),
-        "--out",
-        full.to_str().unwrap(),
-        "-q",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-
-    let mut child = Command::new(env!("CARGO_BIN_EXE_cuqds"))
-        .args([
-            "run",
-            cfg.to_str().unwrap(),
-            "--out",
-            part.to_str().unwrap(),
-            "-q",
-        ])
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let first = part.join("cells/000/result.json");
-    let t0 = std::time::Instant::now();
-    while !first.exists() && t0.elapsed().as_secs() < 60 {
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
-    assert!(first.exists(), "the first cell finished before the kill");
-    assert!(
-        !part.join("summary.json").exists(),
-        "killed before the end (the spci cells are slow)"
-    );
-
-    let o = cuqds(&[
-        "run",
-        cfg.to_str().unwrap(),
-        "--out",
-        part.to_str().unwrap(),
-        "-q",
-        "--resume",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(
-        std::fs::read_to_string(full.join("summary.json")).unwrap(),
-        std::fs::read_to_string(part.join("summary.json")).unwrap()
-    );
-}
+/// Six cells, the spci ones slow: a run that can be interrupted between cells.
+const RESUMABLE: &str = include_str!("fixtures/resumable.yaml");
 
 #[test]
 fn parallel_jobs_give_the_same_summary() {

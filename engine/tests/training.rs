@@ -1187,8 +1187,9 @@ fn train_cached(data: &Splits, cache: &CacheOptions) -> Result<Trained, String> 
     ))
 }
 
-/// What loading the entry in `dir` says, and whether the networks were left untouched.
-fn load_error(data: &Splits, dir: &Path) -> (String, bool) {
+/// Load the entry in `dir` into a fresh model and toy joint loss: whether it loaded
+/// (`Err` with the message on a reject), and whether the networks were left untouched.
+fn load_entry(data: &Splits, dir: &Path) -> (Result<bool, String>, bool) {
     let spec: PluginSpec = serde_yaml::from_str(CACHED_MODEL).unwrap();
     let est = PluginSpec::named("toy");
     let json = cuqds_engine::train::cache_key_json(
@@ -1209,12 +1210,21 @@ fn load_error(data: &Splits, dir: &Path) -> (String, bool) {
     tm.prepare(&data.train).unwrap();
     let before = weights(tm.var_store());
     let mut toy = ToyJoint::new(true);
-    let err = match cache.load(tm, Some(&mut toy)) {
-        Ok(r) => panic!("a damaged entry loaded: {r:?}"),
-        Err(e) => e.to_string(),
-    };
+    let outcome = cache
+        .load(tm, Some(&mut toy))
+        .map(|r| r.is_some())
+        .map_err(|e| e.to_string());
     let untouched = before == weights(tm.var_store()) && toy.log_var.double_value(&[0]) == 0.0;
-    (err, untouched)
+    (outcome, untouched)
+}
+
+/// What loading the damaged entry in `dir` says, and whether the networks were left
+/// untouched.
+fn load_error(data: &Splits, dir: &Path) -> (String, bool) {
+    match load_entry(data, dir) {
+        (Ok(loaded), _) => panic!("a damaged entry loaded (entry found: {loaded})"),
+        (Err(e), untouched) => (e, untouched),
+    }
 }
 
 #[test]
@@ -1369,26 +1379,7 @@ fn checkpoint_cache_reader_never_panics_and_never_loads_changed_tensors() {
 
 /// Whether the entry in `dir` loads (without panicking the caller on a reject).
 fn load_outcome(data: &Splits, dir: &Path) -> bool {
-    let spec: PluginSpec = serde_yaml::from_str(CACHED_MODEL).unwrap();
-    let est = PluginSpec::named("toy");
-    let json = cuqds_engine::train::cache_key_json(
-        "small",
-        &spec,
-        Some(&est),
-        &joint_cfg(),
-        tch::Device::Cpu,
-        7,
-    );
-    let opts = CacheOptions {
-        dir: Some(dir.to_path_buf()),
-        retrain: false,
-    };
-    let cache = cuqds_engine::train::CheckpointCache::new(json, &opts, true);
-    let mut m = model(CACHED_MODEL, 7);
-    let tm = m.trainable().unwrap();
-    tm.prepare(&data.train).unwrap();
-    let mut toy = ToyJoint::new(true);
-    matches!(cache.load(tm, Some(&mut toy)), Ok(Some(_)))
+    matches!(load_entry(data, dir).0, Ok(true))
 }
 
 /// Plugins are built once: the config check keeps each plugin it built, and a run takes
