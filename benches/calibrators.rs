@@ -21,12 +21,7 @@ fn main() {
         })
         .collect();
     let val = &scores[..10_000];
-    let ctx = BuildCtx {
-        path: "calibrator".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: std::path::Path::new("."),
-    };
+    let ctx = BuildCtx::standalone("calibrator");
     println!(
         "{:<18} {:>12} {:>14} {:>12}",
         "calibrator", "steps", "steps/s", "ns/step"

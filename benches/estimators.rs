@@ -34,12 +34,7 @@ fn main() {
         full * 1e3
     );
 
-    let ctx = BuildCtx {
-        path: "calibrator".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: std::path::Path::new("."),
-    };
+    let ctx = BuildCtx::standalone("calibrator");
     let mut x = 0x2545F4914F6CDD1Du64;
     let scores: Vec<f64> = (0..3300)
         .map(|_| {

@@ -19,15 +19,6 @@ const L: usize = 20;
 const J: usize = 30;
 const K: usize = 6;
 
-fn ctx(path: &str) -> BuildCtx<'static> {
-    BuildCtx {
-        path: path.into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("."),
-    }
-}
-
 fn env_usize(name: &str, default: usize) -> usize {
     std::env::var(name)
         .ok()
@@ -37,7 +28,7 @@ fn env_usize(name: &str, default: usize) -> usize {
 
 fn build(yaml: &str) -> Box<dyn cuqds_contract_torch::TorchModel> {
     let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
-    MODELS.build(&spec, &ctx("model")).unwrap()
+    MODELS.build(&spec, &BuildCtx::standalone("model")).unwrap()
 }
 
 /// Samples per second of `calls` forward passes over `batch`.
@@ -80,7 +71,7 @@ fn main() {
     );
     let spec: PluginSpec = serde_yaml::from_str(&yaml).unwrap();
     let data = DATASETS
-        .build(&spec, &ctx("dataset"))
+        .build(&spec, &BuildCtx::standalone("dataset"))
         .unwrap()
         .load()
         .unwrap();

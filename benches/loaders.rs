@@ -58,12 +58,7 @@ fn main() {
     }
     report("parse, 1 thread", mb, n, best);
     // The whole plugin: parallel parse, time split, frame transform, neighbours.
-    let ctx = BuildCtx {
-        path: "dataset".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("/"),
-    };
+    let ctx = BuildCtx::standalone("dataset");
     let spec = PluginSpec {
         name: "argoverse1".into(),
         params: serde_yaml::from_str(&format!("{{root: '{}'}}", root.display())).unwrap(),

@@ -25,22 +25,13 @@ use std::process::Command;
 
 const BATCH: usize = 256;
 
-fn ctx(path: &str) -> BuildCtx<'static> {
-    BuildCtx {
-        path: path.into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("."),
-    }
-}
-
 fn synthetic(train: usize) -> Splits {
     let yaml = format!(
         "{{name: synthetic, params: {{train: {train}, val: {BATCH}, test: 1, obs_len: 20, pred_len: 30}}}}"
     );
     let spec: PluginSpec = serde_yaml::from_str(&yaml).unwrap();
     DATASETS
-        .build(&spec, &ctx("dataset"))
+        .build(&spec, &BuildCtx::standalone("dataset"))
         .unwrap()
         .load()
         .unwrap()
@@ -52,7 +43,7 @@ fn synthetic(train: usize) -> Splits {
 /// trainer's samples per second of that second run.
 fn tch_run(model: &str, warm: &Splits, data: &Splits, epochs: usize, threads: usize) -> f64 {
     let spec = PluginSpec::named(model);
-    let mut m = MODELS.build(&spec, &ctx("model")).unwrap();
+    let mut m = MODELS.build(&spec, &BuildCtx::standalone("model")).unwrap();
     let m = m.trainable().unwrap();
     train(m, &spec, warm, 1, threads);
     train(m, &spec, data, epochs, threads)

@@ -396,10 +396,9 @@ pub fn run_calibrators(
     let mut built = Vec::new();
     for (i, spec) in specs.iter().enumerate() {
         let ctx = BuildCtx {
-            path: format!("calibrator[{i}]"),
             alpha,
             seed,
-            base_dir: Path::new("."),
+            ..BuildCtx::standalone(format!("calibrator[{i}]"))
         };
         match CALIBRATORS.build(spec, &ctx) {
             Ok(c) => built.push((spec, c)),

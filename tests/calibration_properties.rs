@@ -36,10 +36,8 @@ fn config(cases: u32) -> Config {
 
 fn build(name: &str, params: &str, alpha: f64) -> Box<dyn Calibrator> {
     let ctx = BuildCtx {
-        path: "calibrator".into(),
         alpha,
-        seed: 0,
-        base_dir: std::path::Path::new("."),
+        ..BuildCtx::standalone("calibrator")
     };
     let spec = PluginSpec {
         name: name.into(),

@@ -33,12 +33,7 @@ fn data(sub: &str) -> Option<PathBuf> {
 }
 
 fn build(name: &str, params: &str) -> Box<dyn Dataset> {
-    let ctx = BuildCtx {
-        path: "dataset".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("/"),
-    };
+    let ctx = BuildCtx::standalone("dataset");
     let spec = PluginSpec {
         name: name.into(),
         params: serde_yaml::from_str(params).unwrap(),

@@ -249,12 +249,7 @@ fn write_tree(files: &[(String, Vec<u8>)]) -> tempfile::TempDir {
 /// Load dataset `name` with `params` (`{root}` replaced by the case's directory); a
 /// loaded dataset must pass `Trajectories::validate` on every split.
 fn load_dataset(name: &str, params: &str, root: &Path) -> Result<(), String> {
-    let ctx = BuildCtx {
-        path: "dataset".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("/"),
-    };
+    let ctx = BuildCtx::standalone("dataset");
     let yaml = params.replace("{root}", &root.display().to_string());
     let spec = PluginSpec {
         name: name.into(),
@@ -675,12 +670,7 @@ fn predictions_seed() -> Vec<u8> {
 
 /// Build the `predictions` model on the file `path` (the file is read at build).
 fn predictions_model(path: &Path) -> Result<(), String> {
-    let ctx = BuildCtx {
-        path: "model".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("/"),
-    };
+    let ctx = BuildCtx::standalone("model");
     let spec = PluginSpec {
         name: "predictions".into(),
         params: serde_yaml::from_str(&format!("{{path: '{}'}}", path.display())).unwrap(),

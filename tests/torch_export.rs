@@ -17,22 +17,13 @@ const K: usize = 3;
 const L: usize = 8;
 const J: usize = 12;
 
-fn ctx(path: &str) -> BuildCtx<'static> {
-    BuildCtx {
-        path: path.into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: Path::new("."),
-    }
-}
-
 fn data(obs_len: usize, pred_len: usize) -> Splits {
     let yaml = format!(
         "{{name: synthetic, params: {{train: 300, val: 100, test: 157, obs_len: {obs_len}, pred_len: {pred_len}}}}}"
     );
     let spec: PluginSpec = serde_yaml::from_str(&yaml).unwrap();
     DATASETS
-        .build(&spec, &ctx("dataset"))
+        .build(&spec, &BuildCtx::standalone("dataset"))
         .unwrap()
         .load()
         .unwrap()
@@ -40,7 +31,7 @@ fn data(obs_len: usize, pred_len: usize) -> Splits {
 
 fn build(yaml: &str) -> Result<Box<dyn cuqds_contract_torch::TorchModel>, Problems> {
     let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
-    MODELS.build(&spec, &ctx("model"))
+    MODELS.build(&spec, &BuildCtx::standalone("model"))
 }
 
 fn python() -> PathBuf {

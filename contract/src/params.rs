@@ -42,6 +42,20 @@ pub struct BuildCtx<'a> {
     pub base_dir: &'a Path,
 }
 
+impl BuildCtx<'static> {
+    /// A context outside any config file (tools, tests, benches): `alpha` 0.1, seed 0,
+    /// relative paths resolved against the working directory; `path` prefixes the
+    /// problems. Override fields with struct update syntax.
+    pub fn standalone(path: impl Into<String>) -> Self {
+        BuildCtx {
+            path: path.into(),
+            alpha: 0.1,
+            seed: 0,
+            base_dir: Path::new("."),
+        }
+    }
+}
+
 impl BuildCtx<'_> {
     /// Parse this plugin's parameters (null or missing → all defaults).
     pub fn params<P: DeserializeOwned + Serialize + Default>(

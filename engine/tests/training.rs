@@ -23,10 +23,8 @@ fn one_thread() {
 
 fn ctx(path: &str, seed: u64) -> BuildCtx<'static> {
     BuildCtx {
-        path: path.into(),
-        alpha: 0.1,
         seed,
-        base_dir: Path::new("."),
+        ..BuildCtx::standalone(path)
     }
 }
 

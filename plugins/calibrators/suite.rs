@@ -22,10 +22,9 @@ pub const VARIANTS: &[(&str, &str)] = &[
 
 fn build_all(alpha: f64) -> Vec<(String, Box<dyn cuqds_contract::Calibrator>)> {
     let ctx = BuildCtx {
-        path: "calibrator".into(),
         alpha,
         seed: 1,
-        base_dir: std::path::Path::new("."),
+        ..BuildCtx::standalone("calibrator")
     };
     let mut out: Vec<(String, Box<dyn cuqds_contract::Calibrator>)> = CALIBRATORS
         .names()
@@ -198,12 +197,7 @@ fn test_stage_starts_from_the_validated_state() {
 fn throughput_of_variants() {
     let n = 1_000_000;
     let scores = stream(n, 11);
-    let ctx = BuildCtx {
-        path: "calibrator".into(),
-        alpha: 0.1,
-        seed: 0,
-        base_dir: std::path::Path::new("."),
-    };
+    let ctx = BuildCtx::standalone("calibrator");
     for (name, params) in [
         ("quantile_tracker", "{step: fixed, lr: 0.05}"),
         ("quantile_tracker", "{step: decaying}"),

@@ -23,12 +23,7 @@ mod tests {
     use cuqds_contract::{BuildCtx, PluginSpec};
 
     fn score(name: &str, pred: &[f64], truth: &[f64], sigma: &[f64]) -> f64 {
-        let ctx = BuildCtx {
-            path: "score".into(),
-            alpha: 0.1,
-            seed: 0,
-            base_dir: std::path::Path::new("."),
-        };
+        let ctx = BuildCtx::standalone("score");
         SCORES
             .build(&PluginSpec::named(name), &ctx)
             .unwrap()

@@ -1394,7 +1394,7 @@ mod tests {
         use cuqds_contract::{BuildCtx, PluginSpec};
         let build = |yaml: &str| {
             let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
-            let ctx = BuildCtx { path: "estimator".into(), alpha: 0.1, seed: 0, base_dir: std::path::Path::new(".") };
+            let ctx = BuildCtx::standalone("estimator");
             crate::ESTIMATORS.build(&spec, &ctx).err().map(|e| e.to_string())
         };
         assert_eq!(build("{name: gpr}"), None);

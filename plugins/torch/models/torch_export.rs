@@ -576,12 +576,7 @@ mod tests {
         let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
         crate::MODELS.build(
             &spec,
-            &BuildCtx {
-                path: "model".into(),
-                alpha: 0.1,
-                seed: 0,
-                base_dir: Path::new("."),
-            },
+            &BuildCtx::standalone("model"),
         )
     }
 
