@@ -46,7 +46,7 @@ use cuqds_contract::{
     defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
 };
 use cuqds_contract_torch::torch_error;
-use cuqds_contract_torch::train::{routed_residual, Batch, Forward, JointLoss, JointOptimiser, ModelGrad};
+use cuqds_contract_torch::train::{derive_seed, routed_residual, Batch, Forward, JointLoss, JointOptimiser, ModelGrad};
 use cuqds_contract_torch::TorchEstimator;
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};
@@ -400,56 +400,6 @@ pub fn pca_inducing_filtered(x: &Tensor, m: usize, min_eigen: f64) -> Tensor {
     let max = lam.first().copied().unwrap_or(0.0);
     let keep = lam.iter().take_while(|&&l| l >= min_eigen * max && l > 0.0).count().max(1);
     v.narrow(0, 0, keep as i64).contiguous()
-}
-
-/// k-means++ initialisation and Lloyd iterations, deterministic for `seed`.
-pub fn kmeans_inducing(x: &[f64], f: usize, m: usize, seed: u64, iters: usize) -> Vec<f64> {
-    use rand::{Rng, SeedableRng};
-    let n = x.len() / f;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b6d_6561_6e73);
-    let row = |i: usize| &x[i * f..(i + 1) * f];
-    let d2 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>();
-    let mut centres: Vec<f64> = row(rng.random_range(0..n)).to_vec();
-    let mut best: Vec<f64> = (0..n).map(|i| d2(row(i), &centres[..f])).collect();
-    while centres.len() / f < m {
-        let total: f64 = best.iter().sum();
-        let pick = if total > 0.0 {
-            let mut u = rng.random::<f64>() * total;
-            best.iter().position(|&b| {
-                u -= b;
-                u <= 0.0
-            })
-            .unwrap_or(n - 1)
-        } else {
-            rng.random_range(0..n)
-        };
-        let c = row(pick).to_vec();
-        for (i, b) in best.iter_mut().enumerate() {
-            *b = b.min(d2(row(i), &c));
-        }
-        centres.extend(c);
-    }
-    for _ in 0..iters {
-        let mut sums = vec![0.0; m * f];
-        let mut counts = vec![0usize; m];
-        for i in 0..n {
-            let (k, _) = (0..m)
-                .map(|k| (k, d2(row(i), &centres[k * f..(k + 1) * f])))
-                .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
-            counts[k] += 1;
-            for (s, v) in sums[k * f..(k + 1) * f].iter_mut().zip(row(i)) {
-                *s += v;
-            }
-        }
-        for k in 0..m {
-            if counts[k] > 0 {
-                for j in 0..f {
-                    centres[k * f + j] = sums[k * f + j] / counts[k] as f64;
-                }
-            }
-        }
-    }
-    centres
 }
 
 /// Squared distances `[N, M]` between rows of x `[N, F]` and v `[M, F]` (f64, ≥ 0).
@@ -852,7 +802,9 @@ impl Gpr {
             Inducing::Pca => pca_inducing_filtered(x, m.min(width), self.r.pca_min_eigen),
             Inducing::Kmeans => {
                 let m = m.min(n);
-                let c = kmeans_inducing(&f64s(x), width, m, self.seed, 20);
+                // The models' k-means (k-means++ seeding, Lloyd), with its own seed stream.
+                let seed = derive_seed(self.seed, "gpr-kmeans");
+                let c = crate::models::nets::kmeans(&f64s(x), width, m, seed, 20);
                 Tensor::from_slice(&c).view([m as i64, width as i64])
             }
         }
@@ -1405,6 +1357,17 @@ mod tests {
         assert!(e.contains("estimator.params.noise") && e.contains("scale_features: true"), "{e}");
         let e = build("{name: gpr, params: {variant: paper, scale_features: true, noise: scale}}").unwrap();
         assert!(e.contains("estimator.params.noise") && e.contains("variant: paper"), "{e}");
+    }
+
+    #[test]
+    fn kmeans_inducing_variables_give_a_finite_sigma() {
+        let data = golden_data(200);
+        let mut g = Gpr::new(Params { inducing: Inducing::Kmeans, inducing_points: 40, ..Params::default() }, 2);
+        g.fit(&data, &golden_data(0), &Stay).unwrap();
+        // 40 centroids of the 18 input features (more than PCA's 18 components).
+        assert_eq!(g.kernel.as_ref().unwrap().inducing.size(), [40, 18]);
+        let s = g.sigma(&data, &Stay.predict(&data).unwrap()).unwrap().unwrap();
+        assert!(s.values.iter().all(|v| v.is_finite() && *v > 0.0));
     }
 
     #[test]

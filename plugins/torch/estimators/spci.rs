@@ -368,27 +368,35 @@ mod tests {
         e
     }
 
-    #[test]
-    fn sigma_is_causal_shuffling_future_outcomes_changes_nothing() {
-        let outcomes: Vec<Vec<f64>> = (0..200).map(|i| vec![((i * 7919) % 13) as f64 / 3.0, 1.0]).collect();
-        let run = |obs: &[Vec<f64>]| {
-            let mut e = fitted();
-            e.begin_stream(Stage::Test);
-            obs.iter()
-                .map(|o| {
-                    let s = e.next_sigma()[0];
-                    e.observe(o);
-                    s
-                })
-                .collect::<Vec<f64>>()
-        };
-        let base = run(&outcomes);
-        for t in [0usize, 1, 50, 150, 199] {
+    /// sigma along a stream of `outcomes`, from a copy of `e`'s online state.
+    fn stream_sigmas(e: &SpciEstimator, outcomes: &[Vec<f64>]) -> Vec<f64> {
+        let mut e = SpciEstimator { p: e.p.clone(), scale: e.scale, bias: e.bias, weights: e.weights.clone(), recent: e.recent.clone(), vs: nn::VarStore::new(Device::Cpu), head: None };
+        e.begin_stream(Stage::Test);
+        outcomes
+            .iter()
+            .map(|o| {
+                let s = e.next_sigma()[0];
+                e.observe(o);
+                s
+            })
+            .collect()
+    }
+
+    /// Reversing the outcomes from step t on leaves sigma_0..=sigma_t unchanged.
+    fn assert_causal(e: &SpciEstimator, n: usize) -> Vec<f64> {
+        let outcomes: Vec<Vec<f64>> = (0..n).map(|i| vec![((i * 7919) % 13) as f64 / 3.0, 1.0]).collect();
+        let base = stream_sigmas(e, &outcomes);
+        for t in [0, 1, n / 2, n - 1] {
             let mut shuffled = outcomes.clone();
             shuffled[t..].reverse();
-            let other = run(&shuffled);
-            assert_eq!(base[..=t], other[..=t], "sigma_{t} saw a future outcome");
+            assert_eq!(base[..=t], stream_sigmas(e, &shuffled)[..=t], "sigma_{t} saw a future outcome");
         }
+        base
+    }
+
+    #[test]
+    fn sigma_is_causal_shuffling_future_outcomes_changes_nothing() {
+        let base = assert_causal(&fitted(), 200);
         assert!(base.windows(2).any(|w| w[0] != w[1]), "sigma reacts to past outcomes");
     }
 
@@ -452,24 +460,7 @@ mod tests {
         let data = golden_data(60);
         e.fit(&data, &golden_data(0), &Stay).unwrap();
         assert_eq!(e.weights[0], 0.5, "fit kept the jointly trained head");
-        let outcomes: Vec<Vec<f64>> = (0..100).map(|i| vec![((i * 7919) % 13) as f64 / 3.0, 1.0]).collect();
-        let run = |obs: &[Vec<f64>]| {
-            let mut e2 = SpciEstimator { p: e.p.clone(), scale: e.scale, bias: e.bias, weights: e.weights.clone(), recent: e.recent.clone(), vs: nn::VarStore::new(Device::Cpu), head: None };
-            e2.begin_stream(Stage::Test);
-            obs.iter()
-                .map(|o| {
-                    let s = e2.next_sigma()[0];
-                    e2.observe(o);
-                    s
-                })
-                .collect::<Vec<f64>>()
-        };
-        let base = run(&outcomes);
-        for t in [0usize, 1, 50, 99] {
-            let mut shuffled = outcomes.clone();
-            shuffled[t..].reverse();
-            assert_eq!(base[..=t], run(&shuffled)[..=t], "sigma_{t} saw a future outcome");
-        }
+        assert_causal(&e, 100);
     }
 
     #[test]
