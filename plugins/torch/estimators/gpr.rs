@@ -431,23 +431,30 @@ pub fn robust_cholesky(a: &Tensor) -> PluginResult<(Tensor, f64)> {
     }
 }
 
-/// Fixed (no-gradient) lengthscales: l2 of the history part and, with scale features,
-/// l3 of the last `2` columns.
-#[derive(Debug, Clone, Copy)]
+/// The lengthscales: l2 of the history part and, with scale features, l3 of the last
+/// 2 columns (`[1]` f64 tensors, with gradient when they come from the kernel).
 struct Lengths {
-    l2: f64,
-    l3: Option<f64>,
+    l2: Tensor,
+    l3: Option<Tensor>,
 }
 
-/// log r(x, v) = −‖x − v‖²/(2 l2²) (− the scale part), `[N, M]`, no gradient.
-fn log_r_fixed(x: &Tensor, v: &Tensor, len: Lengths) -> Tensor {
-    match len.l3 {
-        // Exactly the expression of the paper-only estimator (bit-identical sigma).
-        None => sq_dist(x, v) / (-2.0 * len.l2 * len.l2),
+impl Lengths {
+    fn fixed(l2: f64, l3: Option<f64>) -> Self {
+        let t = |v: f64| Tensor::from_slice(&[v]);
+        Lengths { l2: t(l2), l3: l3.map(t) }
+    }
+}
+
+/// log r(x, v) = −‖x_a − v_a‖²/(2 l2²) (− ‖x_s − v_s‖²/(2 l3²) with scale features),
+/// `[N, M]`: the kernel's exponent, for training (gradient) and test alike.
+fn log_r(x: &Tensor, v: &Tensor, len: &Lengths) -> Tensor {
+    let l2 = len.l2.to_device(x.device());
+    match &len.l3 {
+        None => sq_dist(x, v) / (l2.square() * -2.0),
         Some(l3) => {
             let (xa, xs) = split_scale(x);
             let (va, vs) = split_scale(v);
-            sq_dist(&xa, &va) / (-2.0 * len.l2 * len.l2) + sq_dist(&xs, &vs) / (-2.0 * l3 * l3)
+            sq_dist(&xa, &va) / (l2.square() * -2.0) + sq_dist(&xs, &vs) / (l3.to_device(x.device()).square() * -2.0)
         }
     }
 }
@@ -461,33 +468,33 @@ fn split_scale(x: &Tensor) -> (Tensor, Tensor) {
 /// GP posterior variance `[N, P]` (module docs), for explicit parameters: used by
 /// the property tests.
 pub fn gp_variance(x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor, floor: f64) -> PluginResult<Tensor> {
-    let len = Lengths { l2, l3: None };
-    let (chol, _) = factor(v, l1, len, eps)?;
-    Ok(variance_with(&chol, x, v, l1, len, floor))
+    let len = Lengths::fixed(l2, None);
+    let (chol, _) = factor(v, l1, &len, eps)?;
+    Ok(variance_with(&chol, x, v, l1, &len, floor))
 }
 
 /// Cholesky factors `[P, M, M]` of l1_p² R + eps_p² I, R = exp(log r(v_i, v_j)), and
 /// the jitter they needed.
-fn factor(v: &Tensor, l1: &Tensor, len: Lengths, eps: &Tensor) -> PluginResult<(Tensor, f64)> {
+fn factor(v: &Tensor, l1: &Tensor, len: &Lengths, eps: &Tensor) -> PluginResult<(Tensor, f64)> {
     let _g = tch::no_grad_guard();
     let m = v.size()[0];
-    let r = log_r_fixed(v, v, len).exp();
+    let r = log_r(v, v, len).exp();
     let eye = Tensor::eye(m, (Kind::Double, v.device()));
     let a = r.unsqueeze(0) * l1.square().view([-1, 1, 1]) + eye.unsqueeze(0) * eps.square().view([-1, 1, 1]);
     robust_cholesky(&a)
 }
 
 /// sigma² `[N, P]` without noise, unclamped.
-fn posterior_variance(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: Lengths) -> Tensor {
+fn posterior_variance(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: &Lengths) -> Tensor {
     let _g = tch::no_grad_guard();
-    let r = log_r_fixed(x, v, len).exp(); // [N, M]
+    let r = log_r(x, v, len).exp(); // [N, M]
     let l1sq = l1.square().view([-1, 1, 1]); // [P,1,1]
     let k_mx = r.transpose(0, 1).unsqueeze(0) * &l1sq; // [P, M, N]
     let w = chol.linalg_solve_triangular(&k_mx, false, true, false); // L w = K_Mx
     l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double) // [P, N]
 }
 
-fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: Lengths, floor: f64) -> Tensor {
+fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: &Lengths, floor: f64) -> Tensor {
     let var = posterior_variance(chol, x, v, l1, len);
     var.clamp_min(floor).transpose(0, 1).contiguous()
 }
@@ -536,23 +543,12 @@ impl GprKernel {
     }
 
     fn lengths(&self) -> Lengths {
-        Lengths {
-            l2: self.l2().double_value(&[0]),
-            l3: self.l3().map(|t| t.double_value(&[0])),
-        }
+        Lengths { l2: self.l2(), l3: self.l3() }
     }
 
     /// log r(x, v) `[N, M]` with the gradient of the lengthscales.
     fn log_r(&self, x: &Tensor, v: &Tensor) -> Tensor {
-        let l2 = self.l2();
-        match self.l3() {
-            None => sq_dist(x, v) / (l2.square() * -2.0),
-            Some(l3) => {
-                let (xa, xs) = split_scale(x);
-                let (va, vs) = split_scale(v);
-                sq_dist(&xa, &va) / (l2.square() * -2.0) + sq_dist(&xs, &vs) / (l3.square() * -2.0)
-            }
-        }
+        log_r(x, v, &self.lengths())
     }
 
     /// The variance floor `[1, P]`, or the absolute floor alone.
@@ -758,15 +754,15 @@ impl Gpr {
             }
         }
         let per = if p == 1 { (n * j) as f64 } else { n as f64 };
-        let r_mean = log_r_fixed(&x, &inducing, len).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
+        let r_mean = log_r(&x, &inducing, &len).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
         let floor = self.p.param_floor;
         let (l1_init, eps_init) = self.init_scales(&var, per, r_mean);
         let mut vs = nn::VarStore::new(self.vs.device());
         let init = |vals: Vec<f64>| Tensor::from_slice(&vals);
         let raw_l1 = vs.root().var_copy("raw_l1", &init(l1_init));
-        let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(len.l2, floor)]));
+        let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(len.l2.double_value(&[0]), floor)]));
         let raw_eps = vs.root().var_copy("raw_eps", &init(eps_init));
-        let raw_l3 = len.l3.map(|l3| vs.root().var_copy("raw_l3", &init(vec![inv_positive(l3, floor)])));
+        let raw_l3 = len.l3.as_ref().map(|l3| vs.root().var_copy("raw_l3", &init(vec![inv_positive(l3.double_value(&[0]), floor)])));
         // w = 0: the noise starts homoscedastic.
         let noise_w = (self.r.noise == Noise::Scale && self.r.scale_features).then(|| vs.root().var_copy("noise_w", &init(vec![0.0, 0.0])));
         // Variables are created as f32; the kernel works in f64 (converted in place, so
@@ -823,9 +819,9 @@ impl Gpr {
         };
         if self.r.scale_features {
             let (xa, xs) = split_scale(x);
-            Lengths { l2: median_dist(&xa), l3: Some(median_dist(&xs)) }
+            Lengths::fixed(median_dist(&xa), Some(median_dist(&xs)))
         } else {
-            Lengths { l2: median_dist(x), l3: None }
+            Lengths::fixed(median_dist(x), None)
         }
     }
 
@@ -879,36 +875,24 @@ impl Gpr {
             .as_ref()
             .ok_or_else(|| PluginError::runtime("gpr: sigma requested before fit"))?;
         let _g = tch::no_grad_guard();
-        let (l1, eps) = (k.l1().detach(), k.eps().detach());
+        let (l1, eps) = (k.l1(), k.eps());
         let len = k.lengths();
         let now = k.values();
         let stale = self.cache.borrow().as_ref().is_none_or(|(vals, _, _)| *vals != now);
         if stale {
-            let (chol, jitter) = factor(&k.inducing, &l1, len, &eps)?;
+            let (chol, jitter) = factor(&k.inducing, &l1, &len, &eps)?;
             self.cache.replace(Some((now, chol, jitter)));
         }
         let cache = self.cache.borrow();
         let chol = &cache.as_ref().expect("factor cached above").1;
-        let var = if k.relative_floor > 0.0 {
-            k.clamp(posterior_variance(chol, x, &k.inducing, &l1, len).transpose(0, 1), &l1).contiguous()
-        } else {
-            variance_with(chol, x, &k.inducing, &l1, len, self.p.variance_floor)
-        };
-        Ok(if self.r.predictive_noise {
-            if k.noise_w.is_some() {
-                var + k.noise(x)
-            } else {
-                var + eps.square().unsqueeze(0)
-            }
-        } else {
-            var
-        })
+        let var = k.clamp(posterior_variance(chol, x, &k.inducing, &l1, &len).transpose(0, 1), &l1).contiguous();
+        Ok(if self.r.predictive_noise { var + k.noise(x) } else { var })
     }
 
     /// The fit report: trained parameters, the jitter used, and how raw sigma fits the
     /// validation residuals (z = e / sigma per coordinate: E z² = 1 and 68.3 % of
     /// |z| ≤ 1 for a calibrated Gaussian sigma; box coverage at q = 1).
-    fn measure(&mut self, val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+    fn measure(&mut self, val: Option<(&Trajectories, &Predictions, &[f64])>) -> PluginResult<()> {
         let Some(k) = &self.kernel else { return Ok(()) };
         let mean = |t: Tensor| t.mean(Kind::Double).double_value(&[]);
         let mut r = vec![
@@ -926,10 +910,8 @@ impl Gpr {
             r.push(("noise_w_speed".to_string(), w[0]));
             r.push(("noise_w_roughness".to_string(), w[1]));
         }
-        if !val.is_empty() {
-            let preds = model.predict(val)?;
-            let sigma = self.sigma(val, &preds)?.expect("gpr always gives sigma");
-            let res = top_mode_residuals(val, &preds);
+        if let Some((val, preds, res)) = val {
+            let sigma = self.sigma(val, preds)?.expect("gpr always gives sigma");
             let jd = val.pred_len * D;
             let (mut z2, mut inside, mut boxed) = (0.0, 0usize, 0usize);
             for (i, e) in res.chunks_exact(jd).enumerate() {
@@ -1038,11 +1020,15 @@ impl Estimator for Gpr {
             self.prepare(train, &res)?;
             self.optimise(train, &res)?;
         }
-        if self.r.refit == Refit::Validation && !val.is_empty() {
-            let res = top_mode_residuals(val, &model.predict(val)?);
+        if val.is_empty() {
+            return self.measure(None);
+        }
+        let preds = model.predict(val)?;
+        let res = top_mode_residuals(val, &preds);
+        if self.r.refit == Refit::Validation {
             self.optimise(val, &res)?;
         }
-        self.measure(val, model)
+        self.measure(Some((val, &preds, &res)))
     }
 
     fn sigma(&self, data: &Trajectories, _preds: &Predictions) -> PluginResult<Option<Sigmas>> {
