@@ -25,9 +25,10 @@ pub fn lr_at(cfg: &TrainConfig, epoch: usize) -> f64 {
 
 /// The optimisers of the trained var stores and the variables they step.
 pub(super) struct OptimiserSet {
-    opts: Vec<nn::Optimizer>,
-    /// Per optimiser: follows the schedule (`set_lr`), false for a joint loss' own one.
-    scheduled: Vec<bool>,
+    /// Optimisers that follow the learning-rate schedule (`set_lr`).
+    scheduled: Vec<nn::Optimizer>,
+    /// A joint loss' own optimiser (`JointOptimiser::Own`): a constant learning rate.
+    own: Vec<nn::Optimizer>,
     /// Every trainable variable of every optimiser, for the global gradient norm.
     vars: Vec<Tensor>,
     /// Clip the global gradient norm to this; 0 = off.
@@ -36,35 +37,30 @@ pub(super) struct OptimiserSet {
 
 impl OptimiserSet {
     /// Optimisers for the model (when it trains) and the joint loss (when it has
-    /// trainable variables), in that order.
+    /// trainable variables).
     pub fn new<'j>(
         model: &dyn TrainableModel,
         joint: Option<&(dyn JointLoss + 'j)>,
         cfg: &TrainConfig,
     ) -> Result<Self, TrainError> {
         let mut set = Self {
-            opts: Vec::new(),
             scheduled: Vec::new(),
+            own: Vec::new(),
             vars: Vec::new(),
             grad_clip: cfg.grad_clip,
         };
         if model.trains() {
             set.vars.extend(model.var_store().trainable_variables());
-            set.opts.push(build(model.var_store(), cfg)?);
-            set.scheduled.push(true);
+            set.scheduled.push(build(model.var_store(), cfg)?);
         }
         if let Some(j) = joint {
             let v = j.var_store().trainable_variables();
             if !v.is_empty() {
                 set.vars.extend(v);
                 match j.optimiser() {
-                    JointOptimiser::Shared => {
-                        set.opts.push(build(j.var_store(), cfg)?);
-                        set.scheduled.push(true);
-                    }
+                    JointOptimiser::Shared => set.scheduled.push(build(j.var_store(), cfg)?),
                     JointOptimiser::Own { lr } => {
-                        set.opts.push(nn::Adam::default().build(j.var_store(), lr)?);
-                        set.scheduled.push(false);
+                        set.own.push(nn::Adam::default().build(j.var_store(), lr)?)
                     }
                 }
             }
@@ -74,28 +70,23 @@ impl OptimiserSet {
 
     /// Nothing to optimise (a frozen model without a joint loss).
     pub fn is_empty(&self) -> bool {
-        self.opts.is_empty()
+        self.scheduled.is_empty() && self.own.is_empty()
     }
 
     pub fn set_lr(&mut self, lr: f64) {
-        for (o, _) in self
-            .opts
-            .iter_mut()
-            .zip(&self.scheduled)
-            .filter(|(_, s)| **s)
-        {
+        for o in self.scheduled.iter_mut() {
             o.set_lr(lr);
         }
     }
 
     /// One step on `loss`: zero the gradients, back-propagate, clip, step.
     pub fn step(&mut self, loss: &Tensor) {
-        for o in self.opts.iter_mut() {
+        for o in self.scheduled.iter_mut().chain(self.own.iter_mut()) {
             o.zero_grad();
         }
         loss.backward();
         clip_global_norm(&self.vars, self.grad_clip);
-        for o in self.opts.iter_mut() {
+        for o in self.scheduled.iter_mut().chain(self.own.iter_mut()) {
             o.step();
         }
     }

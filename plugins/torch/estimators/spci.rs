@@ -97,8 +97,6 @@ impl Default for Params {
 struct JointHead {
     bias: Tensor,
     weights: Tensor,
-    /// Values right after `prepare`: unchanged at `fit` means not trained jointly.
-    initial: Vec<f64>,
     /// The last `window` training magnitudes / r̄ fed to `loss`, newest last.
     window: RefCell<VecDeque<f64>>,
 }
@@ -219,12 +217,12 @@ impl SpciEstimator {
         Ok(())
     }
 
-    /// Whether joint training changed the head (it was trained, or loaded trained).
+    /// Whether joint training moved the head from where `prepare` put it (bias
+    /// `initial_bias()`, zero weights): it was trained, or loaded trained.
     fn trained_jointly(&self) -> bool {
         self.head.as_ref().is_some_and(|h| {
-            let mut now = Vec::<f64>::try_from(h.bias.detach()).unwrap_or_default();
-            now.extend(Vec::<f64>::try_from(h.weights.detach()).unwrap_or_default());
-            now != h.initial
+            let weights = Vec::<f64>::try_from(h.weights.detach()).unwrap_or_default();
+            h.bias.double_value(&[0]) != initial_bias() || weights.iter().any(|&w| w != 0.0)
         })
     }
 
@@ -261,9 +259,7 @@ impl JointLoss for SpciEstimator {
         let weights = vs.root().var_copy("weights", &Tensor::zeros([self.p.window as i64], (Kind::Double, Device::Cpu)));
         vs.double();
         self.vs = vs;
-        let mut initial = vec![initial_bias()];
-        initial.extend(vec![0.0; self.p.window]);
-        self.head = Some(JointHead { bias, weights, initial, window: RefCell::new(VecDeque::new()) });
+        self.head = Some(JointHead { bias, weights, window: RefCell::new(VecDeque::new()) });
         Ok(())
     }
     fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
