@@ -359,12 +359,14 @@ pub fn raw_scale_features(history: &Tensor) -> Tensor {
     let h = history.to_kind(Kind::Double);
     let l = h.size()[1];
     let norm = |t: Tensor| t.square().sum_dim_intlist(-1, false, Kind::Double).sqrt();
-    let last = if l >= 2 { norm(h.select(1, l - 1) - h.select(1, l - 2)) } else { h.select(1, 0).sum_dim_intlist(-1, false, Kind::Double) * 0.0 };
+    // Too short a history for a difference: 0 (the log offset alone).
+    let zero = || Tensor::zeros([h.size()[0]], (Kind::Double, h.device()));
+    let last = if l >= 2 { norm(h.select(1, l - 1) - h.select(1, l - 2)) } else { zero() };
     let rough = if l >= 3 {
         let d2 = h.narrow(1, 2, l - 2) - h.narrow(1, 1, l - 2) * 2.0 + h.narrow(1, 0, l - 2);
         norm(d2).mean_dim(1, false, Kind::Double)
     } else {
-        &last * 0.0
+        zero()
     };
     Tensor::stack(&[(last + SCALE_OFFSET).log(), (rough + SCALE_OFFSET).log()], 1)
 }
