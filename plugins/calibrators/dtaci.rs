@@ -185,7 +185,11 @@ mod tests {
     fn weights_stay_a_distribution() {
         let mut c = DtAci::new(0.1, &Params::default());
         for i in 0..2000 {
-            let s = if i < 1000 { (i % 10) as f64 } else { (i % 10) as f64 * 5.0 };
+            let s = if i < 1000 {
+                (i % 10) as f64
+            } else {
+                (i % 10) as f64 * 5.0
+            };
             c.update(s);
             let total: f64 = c.weights.iter().sum();
             assert!((total - 1.0).abs() < 1e-9);

@@ -30,7 +30,10 @@ pub struct Params {
 
 impl Default for Params {
     fn default() -> Self {
-        Self { beta: 0.01, q0: 1.0 }
+        Self {
+            beta: 0.01,
+            q0: 1.0,
+        }
     }
 }
 
@@ -85,7 +88,8 @@ impl Calibrator for PControl {
     fn run(&mut self, scores: &[f64], thresholds: &mut Vec<f64>) {
         thresholds.reserve(scores.len());
         let (alpha, beta) = (self.alpha, self.beta);
-        let (mut q, mut errors, mut steps, mut max) = (self.q, self.errors, self.steps, self.max_score);
+        let (mut q, mut errors, mut steps, mut max) =
+            (self.q, self.errors, self.steps, self.max_score);
         for &s in scores {
             thresholds.push(q);
             steps += 1;

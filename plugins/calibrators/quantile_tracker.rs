@@ -133,7 +133,11 @@ impl StepSize {
                 if self.exclusive {
                     // The range of the scores before this one, read before pushing it;
                     // the first step has none, and the reference then uses lr itself.
-                    let eta = if self.t == 1 { self.lr } else { self.lr * r.range() };
+                    let eta = if self.t == 1 {
+                        self.lr
+                    } else {
+                        self.lr * r.range()
+                    };
                     r.push(score);
                     eta
                 } else {

@@ -22,14 +22,20 @@ use cuqds_contract::{defaults, is_miss, Calibrator, Plugin};
 use serde::{Deserialize, Serialize};
 
 pub const PLUGIN: Plugin<dyn Calibrator> = Plugin {
-    summary: "SAOCP: SF-OGD experts on geometric covering intervals, combined by coin betting (CBCE)",
+    summary:
+        "SAOCP: SF-OGD experts on geometric covering intervals, combined by coin betting (CBCE)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
         let mut c = ctx.checker();
         c.positive("lr", p.lr);
         c.at_least("lifetime", p.lifetime, 1);
-        c.require("max_level", p.max_level <= 30, "an integer <= 30", p.max_level);
+        c.require(
+            "max_level",
+            p.max_level <= 30,
+            "an integer <= 30",
+            p.max_level,
+        );
         c.require("q0", p.q0.is_finite(), "a finite number", p.q0);
         c.finish()?;
         Ok(Box::new(Saocp::new(ctx.alpha, &p)))

@@ -32,7 +32,12 @@ pub const PLUGIN: Plugin<dyn Calibrator> = Plugin {
         c.require("depth", p.depth <= 8, "an integer <= 8", p.depth);
         c.at_least("lags", p.lags, 1);
         c.at_least("betas", p.betas, 1);
-        c.require("window", p.window > p.lags + 1, "an integer > lags + 1", p.window);
+        c.require(
+            "window",
+            p.window > p.lags + 1,
+            "an integer > lags + 1",
+            p.window,
+        );
         c.finish()?;
         Ok(Box::new(Spci::new(p, ctx.alpha, ctx.seed)))
     },
@@ -122,7 +127,8 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
             o
         })
         .collect();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng =
+        rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     // Weighted conditional distribution of the next score: (target, weight).
     let mut dist: Vec<(f64, f64)> = Vec::new();
     let nodes = (1usize << (p.depth + 1)) - 1;
@@ -132,7 +138,10 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
             counts[rng.random_range(0..n)] += 1;
         }
         // membership: which node each example currently sits in (usize::MAX = out of bag).
-        let mut node_of: Vec<usize> = counts.iter().map(|&c| if c > 0 { 0 } else { usize::MAX }).collect();
+        let mut node_of: Vec<usize> = counts
+            .iter()
+            .map(|&c| if c > 0 { 0 } else { usize::MAX })
+            .collect();
         let mut tree: Vec<Node> = (0..nodes)
             .map(|_| Node {
                 feature: 0,
@@ -144,7 +153,9 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
             if k > 0 && tree[(k - 1) / 2].leaf {
                 continue;
             }
-            if let Some((f, thr)) = best_split(&order, &node_of, &counts, k, &feat, &target, p.min_leaf) {
+            if let Some((f, thr)) =
+                best_split(&order, &node_of, &counts, k, &feat, &target, p.min_leaf)
+            {
                 tree[k] = Node {
                     feature: f,
                     threshold: thr,
@@ -152,7 +163,11 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
                 };
                 for (i, node) in node_of.iter_mut().enumerate() {
                     if *node == k {
-                        *node = if feat(i, f) <= thr { 2 * k + 1 } else { 2 * k + 2 };
+                        *node = if feat(i, f) <= thr {
+                            2 * k + 1
+                        } else {
+                            2 * k + 2
+                        };
                     }
                 }
             }
@@ -160,7 +175,11 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
         // The query's leaf.
         let mut k = 0;
         while k < nodes && !tree[k].leaf {
-            k = if query[tree[k].feature] <= tree[k].threshold { 2 * k + 1 } else { 2 * k + 2 };
+            k = if query[tree[k].feature] <= tree[k].threshold {
+                2 * k + 1
+            } else {
+                2 * k + 2
+            };
         }
         let total: u32 = (0..n).filter(|&i| node_of[i] == k).map(|i| counts[i]).sum();
         if total == 0 {
@@ -188,7 +207,11 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
     };
     let mut best = (f64::INFINITY, f64::INFINITY);
     for b in 0..p.betas {
-        let beta = if p.betas == 1 { 0.0 } else { alpha * b as f64 / (p.betas - 1) as f64 };
+        let beta = if p.betas == 1 {
+            0.0
+        } else {
+            alpha * b as f64 / (p.betas - 1) as f64
+        };
         let (lo, hi) = (quantile(beta), quantile(1.0 - alpha + beta));
         if hi - lo < best.0 {
             best = (hi - lo, hi);
@@ -276,20 +299,34 @@ impl Calibrator for Spci {
         }
         let keep = self.p.window + self.p.lags;
         let base = self.recent.len();
-        let hist: Vec<f64> = self.recent.iter().copied().chain(scores.iter().copied()).collect();
+        let hist: Vec<f64> = self
+            .recent
+            .iter()
+            .copied()
+            .chain(scores.iter().copied())
+            .collect();
         let (p, alpha, seed, step0) = (&self.p, self.alpha, self.seed, self.step);
         thresholds.push(self.q);
         let rest: Vec<f64> = (1..=scores.len())
             .into_par_iter()
             .map(|k| {
                 let end = base + k;
-                predict_threshold(p, alpha, &hist[end.saturating_sub(keep)..end], seed, step0 + k as u64)
+                predict_threshold(
+                    p,
+                    alpha,
+                    &hist[end.saturating_sub(keep)..end],
+                    seed,
+                    step0 + k as u64,
+                )
             })
             .collect();
         self.q = rest[rest.len() - 1];
         thresholds.extend_from_slice(&rest[..rest.len() - 1]);
         self.step += scores.len() as u64;
-        self.recent = hist[hist.len().saturating_sub(keep)..].iter().copied().collect();
+        self.recent = hist[hist.len().saturating_sub(keep)..]
+            .iter()
+            .copied()
+            .collect();
     }
     fn clone_box(&self) -> Box<dyn Calibrator> {
         Box::new(self.clone())
@@ -306,7 +343,10 @@ mod tests {
         let lo: Vec<f64> = (0..310).map(|i| ((i * 37) % 100) as f64 / 100.0).collect();
         // Scaling by a power of two is exact, so every split decision is the same.
         let hi: Vec<f64> = lo.iter().map(|v| v * 8.0).collect();
-        let (a, b) = (predict_threshold(&p, 0.1, &lo, 1, 0), predict_threshold(&p, 0.1, &hi, 1, 0));
+        let (a, b) = (
+            predict_threshold(&p, 0.1, &lo, 1, 0),
+            predict_threshold(&p, 0.1, &hi, 1, 0),
+        );
         assert!(a > 0.5 && a <= 0.99, "{a}");
         assert_eq!(b, 8.0 * a, "scale equivariant");
     }
@@ -316,7 +356,9 @@ mod tests {
         let mut c = Spci::new(Params::default(), 0.1, 3);
         let mut x = 12345u64;
         let mut next = || {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             -(1.0 - (x >> 11) as f64 / (1u64 << 53) as f64).ln()
         };
         for _ in 0..300 {

@@ -19,15 +19,21 @@
 use super::loader::{self, Fractions, RawSample, Skips};
 use super::Frame;
 use cuqds_contract::{
-    defaults, Dataset, Plugin, PluginError, PluginResult, Problems, Splits,
-    Trajectories, D,
+    defaults, Dataset, Plugin, PluginError, PluginResult, Problems, Splits, Trajectories, D,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-pub const COLUMNS: [&str; 6] = ["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME"];
+pub const COLUMNS: [&str; 6] = [
+    "TIMESTAMP",
+    "TRACK_ID",
+    "OBJECT_TYPE",
+    "X",
+    "Y",
+    "CITY_NAME",
+];
 
 pub const PLUGIN: Plugin<dyn Dataset> = Plugin {
     summary: "Argoverse 1 forecasting CSVs; splits by time, city (natural shift) or file lists",
@@ -35,7 +41,12 @@ pub const PLUGIN: Plugin<dyn Dataset> = Plugin {
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
         let mut c = ctx.checker();
-        c.require("root", !p.root.is_empty(), "the path of a directory of CSV files", "\"\"");
+        c.require(
+            "root",
+            !p.root.is_empty(),
+            "the path of a directory of CSV files",
+            "\"\"",
+        );
         c.at_least("obs_len", p.obs_len, 2);
         c.at_least("pred_len", p.pred_len, 1);
         c.positive("dt", p.dt);
@@ -115,9 +126,9 @@ impl<'de> serde::de::Visitor<'de> for NamesVisitor {
         let mut names = Vec::new();
         loop {
             // Which item is bad: the path of a value inside `split` is not tracked.
-            let item = seq.next_element::<Name>().map_err(|e| {
-                serde::de::Error::custom(format_args!("item {}: {e}", names.len()))
-            })?;
+            let item = seq
+                .next_element::<Name>()
+                .map_err(|e| serde::de::Error::custom(format_args!("item {}: {e}", names.len())))?;
             match item {
                 Some(Name(n)) => names.push(n),
                 None => return Ok(Names::List(names)),
@@ -193,7 +204,11 @@ pub enum Split {
         val_fraction: f64,
     },
     /// Explicit lists of sequence names.
-    Files { train: Names, val: Names, test: Names },
+    Files {
+        train: Names,
+        val: Names,
+        test: Names,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -262,9 +277,12 @@ pub fn parse_file(path: &Path, obs_len: usize, pred_len: usize) -> PluginResult<
     let id: u64 = name
         .parse()
         .map_err(|_| err(path, None, "the file name is not an integer sequence id"))?;
-    let text = std::fs::read_to_string(path).map_err(|e| err(path, None, format!("cannot read: {e}")))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| err(path, None, format!("cannot read: {e}")))?;
     let rows = Rows::read(path, &text)?;
-    let city = rows.city.ok_or_else(|| err(path, None, "no data rows after the header"))?;
+    let city = rows
+        .city
+        .ok_or_else(|| err(path, None, "no data rows after the header"))?;
     let agent = the_agent(path, &rows.agents)?;
     let mut a = rows.tracks[agent].clone();
     a.sort_by(|p, q| p.0.total_cmp(&q.0));
@@ -336,7 +354,14 @@ impl<'a> Rows<'a> {
         Ok(rows)
     }
 
-    fn push(&mut self, path: &Path, ln: usize, line: &'a str, at: &[usize; 6], ncols: usize) -> PluginResult<()> {
+    fn push(
+        &mut self,
+        path: &Path,
+        ln: usize,
+        line: &'a str,
+        at: &[usize; 6],
+        ncols: usize,
+    ) -> PluginResult<()> {
         let f: Vec<&str> = line.split(',').collect();
         if f.len() != ncols {
             let why = format!("expected {ncols} fields, found {}", f.len());
@@ -435,10 +460,19 @@ fn the_agent<'a>(path: &Path, agents: &[&'a str]) -> PluginResult<&'a str> {
 impl Argoverse1 {
     fn assemble(&self, samples: Vec<RawSample>, skips: &mut Skips) -> Trajectories {
         let p = &self.p;
-        let (t, dropped) =
-            loader::assemble(samples, p.obs_len, p.pred_len, p.dt, p.frame, p.max_neighbours);
+        let (t, dropped) = loader::assemble(
+            samples,
+            p.obs_len,
+            p.pred_len,
+            p.dt,
+            p.frame,
+            p.max_neighbours,
+        );
         skips.add(
-            format!("neighbours beyond max_neighbours = {} (nearest kept)", p.max_neighbours),
+            format!(
+                "neighbours beyond max_neighbours = {} (nearest kept)",
+                p.max_neighbours
+            ),
             dropped,
         );
         t
@@ -466,7 +500,10 @@ impl Argoverse1 {
             }) => {
                 let samples = usable.into_iter().map(|x| x.1);
                 let (parts, other) = loader::split_by_city(samples, train, test, *val_fraction);
-                skips.add("sequences of a city in neither split.train nor split.test", other);
+                skips.add(
+                    "sequences of a city in neither split.train nor split.test",
+                    other,
+                );
                 let rule = format!(
                     "split by city: train/val on {} (val = latest {val_fraction} in time), test on {}",
                     train.join("+"),
@@ -532,7 +569,10 @@ impl Dataset for Argoverse1 {
             *cities.entry(s.city.clone()).or_default() += 1;
         }
         skips.add(
-            format!("sequences whose AGENT track is shorter than {} steps", p.obs_len + p.pred_len),
+            format!(
+                "sequences whose AGENT track is shorter than {} steps",
+                p.obs_len + p.pred_len
+            ),
             seqs.iter().filter(|s| s.sample.is_none()).count(),
         );
         let usable: Vec<(String, RawSample)> = seqs
@@ -643,7 +683,10 @@ mod tests {
         ]);
         let s = load(d.path(), city_split()).unwrap();
         // MIA: 2 (t=5) is earlier than 1 (t=10): train = [2], val = [1].
-        assert_eq!((s.train.ids.clone(), s.val.ids.clone(), s.test.ids.clone()), (vec![2], vec![1], vec![3]));
+        assert_eq!(
+            (s.train.ids.clone(), s.val.ids.clone(), s.test.ids.clone()),
+            (vec![2], vec![1], vec![3])
+        );
         assert_eq!(s.test.scene_names, vec!["PIT"]);
         // Agent frame: last observed (3, 0) at the origin; future at +1 m per step.
         assert_eq!(&s.test.history_of(0)[6..8], &[0.0, 0.0]);
@@ -654,8 +697,15 @@ mod tests {
         assert_eq!(&nb.mask[..3], &[true, false, false]);
         assert_eq!(&nb.history[6..8], &[0.0, 5.0]);
         let sk: HashMap<_, _> = s.info.skipped.iter().cloned().collect();
-        assert_eq!(sk["sequences whose AGENT track is shorter than 10 steps"], 1);
-        assert!(s.info.protocol.contains("split by city"), "{}", s.info.protocol);
+        assert_eq!(
+            sk["sequences whose AGENT track is shorter than 10 steps"],
+            1
+        );
+        assert!(
+            s.info.protocol.contains("split by city"),
+            "{}",
+            s.info.protocol
+        );
     }
 
     #[test]
@@ -697,7 +747,10 @@ mod tests {
         )
         .unwrap_err()
         .to_string();
-        assert!(s.contains("test split is empty (split by file lists)"), "{s}");
+        assert!(
+            s.contains("test split is empty (split by file lists)"),
+            "{s}"
+        );
         let e = load(
             d.path(),
             Split::Files {
@@ -708,7 +761,10 @@ mod tests {
         )
         .unwrap_err()
         .to_string();
-        assert!(e.contains("sequence 2 is listed in more than one split"), "{e}");
+        assert!(
+            e.contains("sequence 2 is listed in more than one split"),
+            "{e}"
+        );
     }
 
     fn bad(text: &str) -> String {
@@ -738,7 +794,10 @@ mod tests {
         let e = bad(&format!("{h}0,a,AGENT,1,0,MIA\n0,b,AGENT,1,0,MIA\n"));
         assert!(e.contains("2 AGENT tracks (a, b)"), "{e}");
         let e = bad(&format!("{h}0,a,AGENT,1,0,MIA\n0,a,AGENT,1,0,MIA\n"));
-        assert!(e.contains("line 3: the AGENT track has two rows at TIMESTAMP 0"), "{e}");
+        assert!(
+            e.contains("line 3: the AGENT track has two rows at TIMESTAMP 0"),
+            "{e}"
+        );
         let e = bad(&format!("{h}0,a,CAR,1,0,MIA\n"));
         assert!(e.contains("OBJECT_TYPE `CAR`"), "{e}");
         let e = bad(&format!("{h}0,a,AGENT,1,0,MIA\n1,a,AGENT,1,0,PIT\n"));
@@ -747,8 +806,13 @@ mod tests {
         assert!(e.contains("no data rows"), "{e}");
         // The file name must be a sequence id.
         let d = dir_with(&[("abc.csv", csv(0.0, 10, "MIA"))]);
-        let e = parse_file(&d.path().join("abc.csv"), 2, 1).unwrap_err().to_string();
-        assert!(e.contains("abc.csv: the file name is not an integer"), "{e}");
+        let e = parse_file(&d.path().join("abc.csv"), 2, 1)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("abc.csv: the file name is not an integer"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -773,10 +837,17 @@ mod tests {
         let s = (PLUGIN.build)(&raw, &ctx).unwrap().load().unwrap();
         assert_eq!(s.train.ids, vec![4, 1]);
         assert_eq!((s.val.ids.clone(), s.test.ids.clone()), (vec![2], vec![3]));
-        let raw = serde_yaml::from_str("{root: ., split: {kind: files, train: nope.txt, val: [], test: []}}").unwrap();
+        let raw = serde_yaml::from_str(
+            "{root: ., split: {kind: files, train: nope.txt, val: [], test: []}}",
+        )
+        .unwrap();
         let e = (PLUGIN.build)(&raw, &ctx).err().unwrap();
         assert_eq!(e.0[0].path, "dataset.split.train");
-        assert!(e.0[0].message.contains("cannot read the list"), "{}", e.0[0].message);
+        assert!(
+            e.0[0].message.contains("cannot read the list"),
+            "{}",
+            e.0[0].message
+        );
     }
 
     #[test]
@@ -804,14 +875,27 @@ mod tests {
             .err()
             .map(|p| p.to_string());
         assert_eq!(s, None);
-        let s = build("train: [1], val: [2], test: [3]").ok().unwrap().load().unwrap();
-        assert_eq!((s.train.ids, s.val.ids, s.test.ids), (vec![1], vec![2], vec![3]));
-        let e = build("train: [1, 2.5], val: [2], test: [3]").err().unwrap().to_string();
+        let s = build("train: [1], val: [2], test: [3]")
+            .ok()
+            .unwrap()
+            .load()
+            .unwrap();
+        assert_eq!(
+            (s.train.ids, s.val.ids, s.test.ids),
+            (vec![1], vec![2], vec![3])
+        );
+        let e = build("train: [1, 2.5], val: [2], test: [3]")
+            .err()
+            .unwrap()
+            .to_string();
         assert!(
             e.contains("item 1: invalid type: floating point `2.5`, expected a sequence name (a string or an integer)"),
             "{e}"
         );
-        let e = build("train: {a: 1}, val: [2], test: [3]").err().unwrap().to_string();
+        let e = build("train: {a: 1}, val: [2], test: [3]")
+            .err()
+            .unwrap()
+            .to_string();
         assert!(
             e.contains("expected a list of sequence names (strings or integers) or the path of a text file"),
             "{e}"

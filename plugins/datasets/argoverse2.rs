@@ -23,9 +23,7 @@ use super::loader::{self, Fractions, RawSample, Skips};
 use super::Frame;
 use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow::datatypes::DataType;
-use cuqds_contract::{
-    defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D,
-};
+use cuqds_contract::{defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -33,12 +31,18 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 pub const PLUGIN: Plugin<dyn Dataset> = Plugin {
-    summary: "Argoverse 2 scenario parquet files; focal, scored or all tracks; splits by time or city",
+    summary:
+        "Argoverse 2 scenario parquet files; focal, scored or all tracks; splits by time or city",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
         let mut c = ctx.checker();
-        c.require("root", !p.root.is_empty(), "the path of a directory of scenario parquet files", "\"\"");
+        c.require(
+            "root",
+            !p.root.is_empty(),
+            "the path of a directory of scenario parquet files",
+            "\"\"",
+        );
         c.at_least("obs_len", p.obs_len, 2);
         c.at_least("pred_len", p.pred_len, 1);
         c.positive("dt", p.dt);
@@ -157,7 +161,10 @@ fn column(
         bad(
             file,
             None,
-            format!("column `{name}` has type {}, expected {to}: {e}", col.data_type()),
+            format!(
+                "column `{name}` has type {}, expected {to}: {e}",
+                col.data_type()
+            ),
         )
     })
 }
@@ -202,29 +209,42 @@ fn read_rows_unguarded(file: &Path) -> PluginResult<Rows> {
     };
     let mut row0 = 0;
     for batch in reader {
-        let batch = batch.map_err(|e| bad(file, Some(row0 + 1), format!("corrupt parquet data: {e}")))?;
+        let batch =
+            batch.map_err(|e| bad(file, Some(row0 + 1), format!("corrupt parquet data: {e}")))?;
         let n = batch.num_rows();
         let s = |name| -> PluginResult<StringArray> {
             let a = column(file, &batch, name, &DataType::Utf8)?;
             no_nulls(file, a.as_ref(), name, row0)?;
-            Ok(a.as_any().downcast_ref::<StringArray>().expect("cast to Utf8").clone())
+            Ok(a.as_any()
+                .downcast_ref::<StringArray>()
+                .expect("cast to Utf8")
+                .clone())
         };
         let i = |name| -> PluginResult<Int64Array> {
             let a = column(file, &batch, name, &DataType::Int64)?;
             no_nulls(file, a.as_ref(), name, row0)?;
-            Ok(a.as_any().downcast_ref::<Int64Array>().expect("cast to Int64").clone())
+            Ok(a.as_any()
+                .downcast_ref::<Int64Array>()
+                .expect("cast to Int64")
+                .clone())
         };
         let fl = |name| -> PluginResult<Float64Array> {
             let a = column(file, &batch, name, &DataType::Float64)?;
             no_nulls(file, a.as_ref(), name, row0)?;
-            Ok(a.as_any().downcast_ref::<Float64Array>().expect("cast to Float64").clone())
+            Ok(a.as_any()
+                .downcast_ref::<Float64Array>()
+                .expect("cast to Float64")
+                .clone())
         };
         let track = s("track_id")?;
         let timestep = i("timestep")?;
         let observed = {
             let a = column(file, &batch, "observed", &DataType::Boolean)?;
             no_nulls(file, a.as_ref(), "observed", row0)?;
-            a.as_any().downcast_ref::<BooleanArray>().expect("cast to Boolean").clone()
+            a.as_any()
+                .downcast_ref::<BooleanArray>()
+                .expect("cast to Boolean")
+                .clone()
         };
         let category = i("object_category")?;
         let (x, y) = (fl("position_x")?, fl("position_y")?);
@@ -233,7 +253,11 @@ fn read_rows_unguarded(file: &Path) -> PluginResult<Rows> {
         for k in 0..n {
             for (v, name) in [(x.value(k), "position_x"), (y.value(k), "position_y")] {
                 if !v.is_finite() {
-                    return Err(bad(file, Some(row0 + k + 1), format!("{name} is NaN or infinite")));
+                    return Err(bad(
+                        file,
+                        Some(row0 + k + 1),
+                        format!("{name} is NaN or infinite"),
+                    ));
                 }
             }
             let row_scn = scenario.value(k);
@@ -272,7 +296,13 @@ fn read_rows_unguarded(file: &Path) -> PluginResult<Rows> {
 /// most `max_t`: those at a timestep some row has, in order, and how many others
 /// there are (they give no sample: a window needs its anchor's point). Bounded by the
 /// rows, whatever the timestep values; computed in i128 so that nothing overflows.
-fn sliding_anchors(timesteps: &[i64], l: i64, j: i64, stride: usize, max_t: i64) -> (Vec<i64>, usize) {
+fn sliding_anchors(
+    timesteps: &[i64],
+    l: i64,
+    j: i64,
+    stride: usize,
+    max_t: i64,
+) -> (Vec<i64>, usize) {
     let (l, j, stride, max_t) = (l as i128, j as i128, stride as i128, max_t as i128);
     let total = if max_t >= l + j - 1 {
         (max_t - (l + j - 1)) / stride + 1
@@ -332,10 +362,17 @@ impl Argoverse2 {
         let (mut focal, mut others) = (0usize, 0usize);
         for (id, (cat, _)) in tracks {
             if wanted(id, *cat) {
-                *(if *id == r.focal { &mut focal } else { &mut others }) += 1;
+                *(if *id == r.focal {
+                    &mut focal
+                } else {
+                    &mut others
+                }) += 1;
             }
         }
-        skips.add(not_covering("focal tracks", l + j), absent.saturating_mul(focal));
+        skips.add(
+            not_covering("focal tracks", l + j),
+            absent.saturating_mul(focal),
+        );
         skips.add(not_covering("tracks", l + j), absent.saturating_mul(others));
         Ok(present)
     }
@@ -353,12 +390,19 @@ impl Argoverse2 {
                 return Err(bad(
                     file,
                     Some(k + 1),
-                    format!("track {} has two rows at timestep {}", r.track[k], r.timestep[k]),
+                    format!(
+                        "track {} has two rows at timestep {}",
+                        r.track[k], r.timestep[k]
+                    ),
                 ));
             }
         }
         if !tracks.contains_key(&r.focal) {
-            return Err(bad(file, None, format!("the focal track {} has no rows", r.focal)));
+            return Err(bad(
+                file,
+                None,
+                format!("the focal track {} has no rows", r.focal),
+            ));
         }
         let (l, j) = (p.obs_len as i64, p.pred_len as i64);
         let mut skips = Skips::default();
@@ -386,7 +430,11 @@ impl Argoverse2 {
                     })
                     .map(|v| v.concat());
                 let Some(points) = window else {
-                    let who = if *id == r.focal { "focal tracks" } else { "tracks" };
+                    let who = if *id == r.focal {
+                        "focal tracks"
+                    } else {
+                        "tracks"
+                    };
                     skips.add(not_covering(who), 1);
                     continue;
                 };
@@ -453,7 +501,10 @@ impl Dataset for Argoverse2 {
             let (mut t, dropped) =
                 loader::assemble(part, p.obs_len, p.pred_len, p.dt, p.frame, p.max_neighbours);
             skips.add(
-                format!("neighbours beyond max_neighbours = {} (nearest kept)", p.max_neighbours),
+                format!(
+                    "neighbours beyond max_neighbours = {} (nearest kept)",
+                    p.max_neighbours
+                ),
                 dropped,
             );
             for (i, id) in t.ids.iter_mut().enumerate() {
@@ -508,7 +559,10 @@ impl Argoverse2 {
             } => {
                 let sorted = loader::time_sorted(all);
                 let (parts, other) = loader::split_by_city(sorted, train, test, *val_fraction);
-                skips.add("samples of a city in neither split.train nor split.test", other);
+                skips.add(
+                    "samples of a city in neither split.train nor split.test",
+                    other,
+                );
                 let rule = format!(
                     "split by city: train/val on {} (val = latest {val_fraction}), test on {}",
                     train.join("+"),
@@ -562,24 +616,60 @@ mod tests {
             rows[k].4 = f64::NAN;
         }
         let file = std::fs::File::create(path).unwrap();
-        let mut w = SerializedFileWriter::new(file, schema, Arc::new(WriterProperties::builder().build())).unwrap();
+        let mut w =
+            SerializedFileWriter::new(file, schema, Arc::new(WriterProperties::builder().build()))
+                .unwrap();
         let mut g = w.next_row_group().unwrap();
         let n = rows.len();
         let bytes = |s: &str| ByteArray::from(s);
         let mut col = 0;
         while let Some(mut c) = g.next_column().unwrap() {
             match col {
-                0 => c.typed::<BoolType>().write_batch(&rows.iter().map(|r| r.0).collect::<Vec<_>>(), None, None),
-                1 => c.typed::<ByteArrayType>().write_batch(&rows.iter().map(|r| bytes(r.1)).collect::<Vec<_>>(), None, None),
-                2 => c.typed::<Int64Type>().write_batch(&rows.iter().map(|r| r.2).collect::<Vec<_>>(), None, None),
-                3 => c.typed::<Int64Type>().write_batch(&rows.iter().map(|r| r.3).collect::<Vec<_>>(), None, None),
-                4 => c.typed::<DoubleType>().write_batch(&rows.iter().map(|r| r.4).collect::<Vec<_>>(), None, None),
-                5 => c.typed::<DoubleType>().write_batch(&rows.iter().map(|r| r.5).collect::<Vec<_>>(), None, None),
-                6 => c.typed::<ByteArrayType>().write_batch(&vec![bytes("scn"); n], None, None),
-                7 if ts_double => c.typed::<DoubleType>().write_batch(&vec![2e9; n], None, None),
-                7 => c.typed::<Int64Type>().write_batch(&vec![2_000_000_000; n], None, None),
-                8 => c.typed::<ByteArrayType>().write_batch(&vec![bytes(focal); n], None, None),
-                _ => c.typed::<ByteArrayType>().write_batch(&vec![bytes("austin"); n], None, None),
+                0 => c.typed::<BoolType>().write_batch(
+                    &rows.iter().map(|r| r.0).collect::<Vec<_>>(),
+                    None,
+                    None,
+                ),
+                1 => c.typed::<ByteArrayType>().write_batch(
+                    &rows.iter().map(|r| bytes(r.1)).collect::<Vec<_>>(),
+                    None,
+                    None,
+                ),
+                2 => c.typed::<Int64Type>().write_batch(
+                    &rows.iter().map(|r| r.2).collect::<Vec<_>>(),
+                    None,
+                    None,
+                ),
+                3 => c.typed::<Int64Type>().write_batch(
+                    &rows.iter().map(|r| r.3).collect::<Vec<_>>(),
+                    None,
+                    None,
+                ),
+                4 => c.typed::<DoubleType>().write_batch(
+                    &rows.iter().map(|r| r.4).collect::<Vec<_>>(),
+                    None,
+                    None,
+                ),
+                5 => c.typed::<DoubleType>().write_batch(
+                    &rows.iter().map(|r| r.5).collect::<Vec<_>>(),
+                    None,
+                    None,
+                ),
+                6 => c
+                    .typed::<ByteArrayType>()
+                    .write_batch(&vec![bytes("scn"); n], None, None),
+                7 if ts_double => c
+                    .typed::<DoubleType>()
+                    .write_batch(&vec![2e9; n], None, None),
+                7 => c
+                    .typed::<Int64Type>()
+                    .write_batch(&vec![2_000_000_000; n], None, None),
+                8 => c
+                    .typed::<ByteArrayType>()
+                    .write_batch(&vec![bytes(focal); n], None, None),
+                _ => c
+                    .typed::<ByteArrayType>()
+                    .write_batch(&vec![bytes("austin"); n], None, None),
             }
             .unwrap();
             c.close().unwrap();
@@ -664,39 +754,69 @@ mod tests {
             assert_eq!(s.train.len() + s.val.len() + s.test.len(), 3);
             assert_eq!(s.test.scene_names, vec!["austin"]);
             // 2e9 ns = 2 s, plus anchor 4 × 0.1 s.
-            assert!((s.test.timestamp[0] - 2.4).abs() < 1e-9, "{}", s.test.timestamp[0]);
+            assert!(
+                (s.test.timestamp[0] - 2.4).abs() < 1e-9,
+                "{}",
+                s.test.timestamp[0]
+            );
             assert_eq!(&s.test.history_of(0)[4..6], &[0.0, 0.0]);
             assert_eq!(&s.test.future_of(0)[6..8], &[4.0, 0.0]);
             let sk: HashMap<_, _> = s.info.skipped.iter().cloned().collect();
-            assert_eq!(sk["tracks not covering the 7-step window (history + future)"], 1);
+            assert_eq!(
+                sk["tracks not covering the 7-step window (history + future)"],
+                1
+            );
         }
         // A focal track that is not full length: skipped and counted; the split is
         // then empty, which is an error naming the rule.
         let d = tempfile::tempdir().unwrap();
-        write(&d.path().join("a.parquet"), &[("f", 3, 3, 9, 0.0), ("s", 2, 0, 9, 1.0)], "f", true, None);
+        write(
+            &d.path().join("a.parquet"),
+            &[("f", 3, 3, 9, 0.0), ("s", 2, 0, 9, 1.0)],
+            "f",
+            true,
+            None,
+        );
         let e = load(d.path(), Params::default()).unwrap_err().to_string();
         assert!(e.contains("train split is empty"), "{e}");
         let s = load(
             d.path(),
             Params {
                 agents: Agents::Scored,
-                split: Split::Time(Fractions { train: 1.0, val: 0.0, test: 0.0 }),
+                split: Split::Time(Fractions {
+                    train: 1.0,
+                    val: 0.0,
+                    test: 0.0,
+                }),
                 ..Params::default()
             },
         );
-        assert!(s.unwrap_err().to_string().contains("validation split is empty"));
+        assert!(s
+            .unwrap_err()
+            .to_string()
+            .contains("validation split is empty"));
     }
 
     #[test]
     fn sliding_windows() {
         let d = tempfile::tempdir().unwrap();
-        write(&d.path().join("a.parquet"), &[("f", 3, 0, 9, 0.0), ("s", 2, 0, 9, 1.0)], "f", false, None);
+        write(
+            &d.path().join("a.parquet"),
+            &[("f", 3, 0, 9, 0.0), ("s", 2, 0, 9, 1.0)],
+            "f",
+            false,
+            None,
+        );
         // 10 timesteps, window 7, stride 1: starts 0..=3, focal only.
         let s = load(
             d.path(),
             Params {
                 stride: 1,
-                split: Split::Time(Fractions { train: 0.5, val: 0.25, test: 0.25 }),
+                split: Split::Time(Fractions {
+                    train: 0.5,
+                    val: 0.25,
+                    test: 0.25,
+                }),
                 ..Params::default()
             },
         )
@@ -709,10 +829,20 @@ mod tests {
     #[test]
     fn bad_files_name_file_row_and_reason() {
         let d = tempfile::tempdir().unwrap();
-        write(&d.path().join("a.parquet"), &[("f", 3, 0, 9, 0.0)], "f", false, Some(3));
+        write(
+            &d.path().join("a.parquet"),
+            &[("f", 3, 0, 9, 0.0)],
+            "f",
+            false,
+            Some(3),
+        );
         let e = load(d.path(), Params::default()).unwrap_err();
         assert!(e.is_bad_input());
-        assert!(e.to_string().contains("a.parquet:row 4: position_x is NaN or infinite"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("a.parquet:row 4: position_x is NaN or infinite"),
+            "{e}"
+        );
         // Truncated file.
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("a.parquet");
@@ -734,12 +864,17 @@ mod tests {
     #[test]
     fn missing_column_is_named() {
         let d = tempfile::tempdir().unwrap();
-        let schema = Arc::new(parse_message_type("message s { REQUIRED INT64 timestep; }").unwrap());
+        let schema =
+            Arc::new(parse_message_type("message s { REQUIRED INT64 timestep; }").unwrap());
         let f = std::fs::File::create(d.path().join("b.parquet")).unwrap();
-        let mut w = SerializedFileWriter::new(f, schema, Arc::new(WriterProperties::builder().build())).unwrap();
+        let mut w =
+            SerializedFileWriter::new(f, schema, Arc::new(WriterProperties::builder().build()))
+                .unwrap();
         let mut g = w.next_row_group().unwrap();
         let mut c = g.next_column().unwrap().unwrap();
-        c.typed::<Int64Type>().write_batch(&[1], None, None).unwrap();
+        c.typed::<Int64Type>()
+            .write_batch(&[1], None, None)
+            .unwrap();
         c.close().unwrap();
         g.close().unwrap();
         w.close().unwrap();

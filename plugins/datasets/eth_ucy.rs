@@ -18,9 +18,7 @@
 //! Sample ids are positions in the split's stream plus split × 2^40.
 use super::loader::{self, RawSample, Skips};
 use super::Frame;
-use cuqds_contract::{
-    defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D,
-};
+use cuqds_contract::{defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -156,8 +154,18 @@ pub(crate) fn parse_file(path: &Path) -> PluginResult<(Vec<i64>, Vec<Row>)> {
                 ),
             ));
         }
-        let frame = integer_id(loader::number(fields[0], path, ln, "frame")?, path, ln, "frame")?;
-        let ped = integer_id(loader::number(fields[1], path, ln, "ped_id")?, path, ln, "ped_id")?;
+        let frame = integer_id(
+            loader::number(fields[0], path, ln, "frame")?,
+            path,
+            ln,
+            "frame",
+        )?;
+        let ped = integer_id(
+            loader::number(fields[1], path, ln, "ped_id")?,
+            path,
+            ln,
+            "ped_id",
+        )?;
         let x = loader::coordinate(fields[2], path, ln, "x")?;
         let y = loader::coordinate(fields[3], path, ln, "y")?;
         if let Some(prev) = seen.insert((frame, ped), ln) {
@@ -170,7 +178,11 @@ pub(crate) fn parse_file(path: &Path) -> PluginResult<(Vec<i64>, Vec<Row>)> {
         rows.push((frame, ped, x, y));
     }
     if rows.is_empty() {
-        return Err(PluginError::input(path.display(), None, "the file has no observations"));
+        return Err(PluginError::input(
+            path.display(),
+            None,
+            "the file has no observations",
+        ));
     }
     let mut frames: Vec<i64> = rows.iter().map(|r| r.0).collect();
     frames.sort_unstable();
@@ -200,7 +212,11 @@ fn group(frames: Vec<i64>, rows: Vec<Row>) -> Parsed {
 fn longest_run(t: &[usize]) -> usize {
     let (mut best, mut cur) = (0, 0);
     for (i, &k) in t.iter().enumerate() {
-        cur = if i > 0 && k == t[i - 1] + 1 { cur + 1 } else { 1 };
+        cur = if i > 0 && k == t[i - 1] + 1 {
+            cur + 1
+        } else {
+            1
+        };
         best = best.max(cur);
     }
     best
@@ -220,7 +236,10 @@ impl EthUcy {
         let secs_per_frame = p.dt / FRAME_STEP;
         let mut skips = Skips::default();
         skips.add(
-            format!("pedestrian tracks shorter than {seq} frames ({})", p.windowing.label()),
+            format!(
+                "pedestrian tracks shorter than {seq} frames ({})",
+                p.windowing.label()
+            ),
             d.tracks.values().filter(|t| longest_run(t) < seq).count(),
         );
         // Evenly spaced frame ids: the file's usual step (the smallest difference).
@@ -247,7 +266,10 @@ impl EthUcy {
                 .collect();
             if complete.len() < p.min_peds {
                 skips.add(
-                    format!("windows with fewer than {} complete pedestrians", p.min_peds),
+                    format!(
+                        "windows with fewer than {} complete pedestrians",
+                        p.min_peds
+                    ),
                     1,
                 );
                 start += p.stride;
@@ -318,13 +340,26 @@ impl EthUcy {
             return Err(loader::empty_split(
                 &dir,
                 name,
-                &format!("no window of {} frames with {} complete pedestrians", p.obs_len + p.pred_len, p.min_peds),
+                &format!(
+                    "no window of {} frames with {} complete pedestrians",
+                    p.obs_len + p.pred_len,
+                    p.min_peds
+                ),
             ));
         }
-        let (mut t, dropped) =
-            loader::assemble(samples, p.obs_len, p.pred_len, p.dt, p.frame, p.max_neighbours);
+        let (mut t, dropped) = loader::assemble(
+            samples,
+            p.obs_len,
+            p.pred_len,
+            p.dt,
+            p.frame,
+            p.max_neighbours,
+        );
         skips.add(
-            format!("neighbours beyond max_neighbours = {} (nearest kept)", p.max_neighbours),
+            format!(
+                "neighbours beyond max_neighbours = {} (nearest kept)",
+                p.max_neighbours
+            ),
             dropped,
         );
         for (k, id) in t.ids.iter_mut().enumerate() {
@@ -430,7 +465,11 @@ mod tests {
     fn sgan_windows_and_skips() {
         // Peds 1 and 2 over 25 frames: 6 windows of 20; ped 3 too short (10 frames).
         let good = walkers(&[(1, 0, 25), (2, 0, 25), (3, 5, 10)]);
-        let dir = tree([("train", good.clone()), ("val", good.clone()), ("test", good)]);
+        let dir = tree([
+            ("train", good.clone()),
+            ("val", good.clone()),
+            ("test", good),
+        ]);
         let s = load(dir.path(), Params::default()).unwrap();
         assert_eq!(s.test.len(), 12);
         assert_eq!(s.test.obs_len, 8);
@@ -442,8 +481,15 @@ mod tests {
         assert!(s.test.timestamp.windows(2).all(|w| w[0] <= w[1]));
         let skipped: HashMap<_, _> = s.info.skipped.iter().cloned().collect();
         // Ped 3 in each of the three splits.
-        assert_eq!(skipped["pedestrian tracks shorter than 20 frames (sgan)"], 3);
-        assert!(s.info.protocol.contains("Social-GAN"), "{}", s.info.protocol);
+        assert_eq!(
+            skipped["pedestrian tracks shorter than 20 frames (sgan)"],
+            3
+        );
+        assert!(
+            s.info.protocol.contains("Social-GAN"),
+            "{}",
+            s.info.protocol
+        );
     }
 
     #[test]
@@ -481,7 +527,11 @@ mod tests {
                 f.join("\t") + "\n"
             })
             .collect();
-        let dir = tree([("train", text.clone()), ("val", text.clone()), ("test", text)]);
+        let dir = tree([
+            ("train", text.clone()),
+            ("val", text.clone()),
+            ("test", text),
+        ]);
         assert_eq!(load(dir.path(), Params::default()).unwrap().test.len(), 6);
         let e = load(
             dir.path(),
@@ -496,7 +546,11 @@ mod tests {
 
     fn bad(text: &str) -> String {
         let good = walkers(&[(1, 0, 25), (2, 0, 25)]);
-        let dir = tree([("train", text.to_string()), ("val", good.clone()), ("test", good)]);
+        let dir = tree([
+            ("train", text.to_string()),
+            ("val", good.clone()),
+            ("test", good),
+        ]);
         let e = load(dir.path(), Params::default()).unwrap_err();
         assert!(e.is_bad_input());
         e.to_string()
@@ -513,7 +567,10 @@ mod tests {
         let e = bad("0 1 1.0\n");
         assert!(e.contains("line 1: expected 4 fields"), "{e}");
         let e = bad("0 1 1 1\n0 1 2 2\n");
-        assert!(e.contains("line 2: pedestrian 1 appears twice in frame 0"), "{e}");
+        assert!(
+            e.contains("line 2: pedestrian 1 appears twice in frame 0"),
+            "{e}"
+        );
         let e = bad("0.5 1 1 1\n");
         assert!(e.contains("frame must be an integer"), "{e}");
         let e = bad("\n\n");

@@ -29,7 +29,8 @@
 //! are exactly those of a generator without the oracle.
 use super::Frame;
 use cuqds_contract::{
-    defaults, Dataset, DatasetInfo, Neighbours, Plugin, PluginResult, Problems, Splits, Trajectories, D,
+    defaults, Dataset, DatasetInfo, Neighbours, Plugin, PluginResult, Problems, Splits,
+    Trajectories, D,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -38,7 +39,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 pub const PLUGIN: Plugin<dyn Dataset> = Plugin {
-    summary: "embedded unicycle-agent generator with a configurable shift schedule on the test stream",
+    summary:
+        "embedded unicycle-agent generator with a configurable shift schedule on the test stream",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let mut p: Params = ctx.params(raw)?;
@@ -335,7 +337,13 @@ impl Agent {
 
 impl Synthetic {
     /// A new agent at `start` (draws its speed, turn rate, acceleration and heading).
-    fn spawn(&self, rng: &mut ChaCha8Rng, c: Condition, aggressive: bool, start: [f64; 2]) -> Agent {
+    fn spawn(
+        &self,
+        rng: &mut ChaCha8Rng,
+        c: Condition,
+        aggressive: bool,
+        start: [f64; 2],
+    ) -> Agent {
         let p = &self.p;
         let agg = if aggressive { p.aggressive_factor } else { 1.0 };
         let speed_mult = if aggressive { 1.5 } else { 1.0 };
@@ -356,7 +364,14 @@ impl Synthetic {
     }
 
     /// Simulate `steps` noisy positions of one agent starting at `start`.
-    fn agent(&self, rng: &mut ChaCha8Rng, c: Condition, aggressive: bool, start: [f64; 2], steps: usize) -> Vec<f64> {
+    fn agent(
+        &self,
+        rng: &mut ChaCha8Rng,
+        c: Condition,
+        aggressive: bool,
+        start: [f64; 2],
+        steps: usize,
+    ) -> Vec<f64> {
         let mut agent = self.spawn(rng, c, aggressive, start);
         let mut out = Vec::with_capacity(steps * D);
         for _ in 0..steps {
@@ -404,13 +419,17 @@ impl Synthetic {
         let mut oracle_rng = ChaCha8Rng::seed_from_u64(splitmix(key ^ 0x6f72_6163_6c65));
         let aggressive = rng.random::<f64>() < c.aggressive;
         let start = [rng.random::<f64>() * 1000.0, rng.random::<f64>() * 1000.0];
-        let (points, oracle) = self.observed_and_oracle(&mut rng, &mut oracle_rng, c, aggressive, start);
+        let (points, oracle) =
+            self.observed_and_oracle(&mut rng, &mut oracle_rng, c, aggressive, start);
         let mut neighbours = vec![0.0; p.neighbours * p.obs_len * D];
         let mut mask = vec![false; p.neighbours];
         if p.neighbours > 0 {
             let count = rng.random_range(0..=p.neighbours);
             for k in 0..count {
-                let at = [start[0] + 20.0 * normal(&mut rng), start[1] + 20.0 * normal(&mut rng)];
+                let at = [
+                    start[0] + 20.0 * normal(&mut rng),
+                    start[1] + 20.0 * normal(&mut rng),
+                ];
                 let nb = self.agent(&mut rng, c, false, at, p.obs_len);
                 neighbours[k * p.obs_len * D..(k + 1) * p.obs_len * D].copy_from_slice(&nb);
                 mask[k] = true;
@@ -430,7 +449,11 @@ impl Synthetic {
         let sims: Vec<Simulated> = (0..n)
             .into_par_iter()
             .map(|i| {
-                let u = if n > 1 { i as f64 / (n - 1) as f64 } else { 0.0 };
+                let u = if n > 1 {
+                    i as f64 / (n - 1) as f64
+                } else {
+                    0.0
+                };
                 let mut s = self.sample(split, i, condition(p, shifts, u));
                 let (hist, fut) = s.points.split_at_mut(p.obs_len * D);
                 p.frame.apply(p.obs_len, hist, fut, &mut s.neighbours);
@@ -555,18 +578,29 @@ mod tests {
         assert_eq!((c0.noise, c0.dynamics, c0.aggressive), (1.0, 1.0, 0.0));
         assert_eq!((c1.noise, c1.dynamics, c1.aggressive), (6.0, 1.0, 1.0));
         assert_eq!(condition(&p, &s, 0.49).noise, 1.0 + 2.0 * 0.49);
-        let per = condition(&p, &[Shift::Periodic { period: 1.0, amplitude: 0.5 }], 0.25);
+        let per = condition(
+            &p,
+            &[Shift::Periodic {
+                period: 1.0,
+                amplitude: 0.5,
+            }],
+            0.25,
+        );
         assert!((per.noise - 1.5).abs() < 1e-12);
         assert_eq!(change_points(&s, 400), vec![200]);
     }
 
     #[test]
     fn noise_ramp_makes_the_end_of_the_stream_harder() {
-        let d = make(vec![Shift::NoiseRamp { from: 1.0, to: 5.0 }]).load().unwrap();
+        let d = make(vec![Shift::NoiseRamp { from: 1.0, to: 5.0 }])
+            .load()
+            .unwrap();
         // Jerk of observed histories grows with the noise multiplier.
         let rough = |i: usize| {
             let h = d.test.history_of(i);
-            (2..20).map(|k| (h[2 * k] - 2.0 * h[2 * k - 2] + h[2 * k - 4]).abs()).sum::<f64>()
+            (2..20)
+                .map(|k| (h[2 * k] - 2.0 * h[2 * k - 2] + h[2 * k - 4]).abs())
+                .sum::<f64>()
         };
         let first: f64 = (0..100).map(rough).sum();
         let last: f64 = (300..400).map(rough).sum();
@@ -575,9 +609,15 @@ mod tests {
 
     #[test]
     fn oracle_scale_grows_with_the_horizon_and_the_noise() {
-        let d = make(vec![Shift::NoiseRamp { from: 1.0, to: 5.0 }]).load().unwrap();
+        let d = make(vec![Shift::NoiseRamp { from: 1.0, to: 5.0 }])
+            .load()
+            .unwrap();
         let j = d.test.pred_len;
-        let o = d.test.oracle_sigma.as_ref().expect("synthetic data carry the oracle");
+        let o = d
+            .test
+            .oracle_sigma
+            .as_ref()
+            .expect("synthetic data carry the oracle");
         d.test.validate().unwrap();
         let mean_at = |range: std::ops::Range<usize>, step: usize| {
             range.clone().map(|i| o[i * j + step]).sum::<f64>() / range.len() as f64
@@ -599,7 +639,10 @@ mod tests {
             .map(|&i| obs * (1.0 + 4.0 * i as f64 / 399.0) * (31.0f64 / 32.0).sqrt())
             .sum::<f64>()
             / calm.len() as f64;
-        assert!((got / want - 1.0).abs() < 0.05, "step-0 oracle {got}, expected {want}");
+        assert!(
+            (got / want - 1.0).abs() < 0.05,
+            "step-0 oracle {got}, expected {want}"
+        );
     }
 
     #[test]

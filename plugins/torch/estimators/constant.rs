@@ -1,7 +1,9 @@
 //! `constant`: sigma = a fixed value (1 by default), i.e. plain residual conformal
 //! prediction (SPEC §5).
+use cuqds_contract::{
+    defaults, Estimator, Plugin, PluginResult, Predictions, Sigmas, Trajectories,
+};
 use cuqds_contract_torch::TorchEstimator;
-use cuqds_contract::{defaults, Estimator, Plugin, PluginResult, Predictions, Sigmas, Trajectories};
 use serde::{Deserialize, Serialize};
 
 pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
@@ -36,4 +38,3 @@ impl Estimator for Constant {
     }
 }
 impl TorchEstimator for Constant {}
-

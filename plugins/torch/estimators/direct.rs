@@ -16,12 +16,15 @@
 //! fitted afterwards on the fixed model's training residuals) and predicts sigma from
 //! the inputs alone at test time. At the defaults (d = 32, 4 heads, L = 20) it has
 //! 6,113 parameters (measured by the trainer).
-use cuqds_contract_torch::torch_error;
-use cuqds_contract_torch::TorchEstimator;
-use cuqds_contract_torch::train::{derive_seed, routed_residual, with_seed, Batch, Forward, JointLoss, ModelGrad};
 use cuqds_contract::{
-    defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
+    defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas,
+    Trajectories, D,
 };
+use cuqds_contract_torch::torch_error;
+use cuqds_contract_torch::train::{
+    derive_seed, routed_residual, with_seed, Batch, Forward, JointLoss, ModelGrad,
+};
+use cuqds_contract_torch::TorchEstimator;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
@@ -114,11 +117,21 @@ impl Net {
         let d = x.size()[2];
         let h = self.heads;
         let split = |t: Tensor| t.view([b, l, h, d / h]).transpose(1, 2); // [B, h, L, d/h]
-        let (q, k, v) = (split(self.q.forward(&x)), split(self.k.forward(&x)), split(self.v.forward(&x)));
-        let att = (q.matmul(&k.transpose(-2, -1)) / ((d / h) as f64).sqrt()).softmax(-1, Kind::Float);
+        let (q, k, v) = (
+            split(self.q.forward(&x)),
+            split(self.k.forward(&x)),
+            split(self.v.forward(&x)),
+        );
+        let att =
+            (q.matmul(&k.transpose(-2, -1)) / ((d / h) as f64).sqrt()).softmax(-1, Kind::Float);
         let ctx = att.matmul(&v).transpose(1, 2).contiguous().view([b, l, d]);
         let y = self.norm.forward(&(x + self.o.forward(&ctx)));
-        self.out.forward(&self.hidden.forward(&y.mean_dim(1, false, Kind::Float)).relu())
+        self.out.forward(
+            &self
+                .hidden
+                .forward(&y.mean_dim(1, false, Kind::Float))
+                .relu(),
+        )
     }
 }
 
@@ -137,7 +150,10 @@ fn flat(vs: &nn::VarStore) -> Vec<f32> {
     let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     vars.iter()
-        .flat_map(|(_, t)| Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
+        .flat_map(|(_, t)| {
+            Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1).to_device(Device::Cpu))
+                .unwrap_or_default()
+        })
         .collect()
 }
 
@@ -169,7 +185,10 @@ impl Direct {
             }
         }
         let rms = (sq / (n * train.obs_len * D) as f64).sqrt().max(1e-3) as f32;
-        tch::no_grad(|| net.scale.copy_(&Tensor::from_slice(&[rms]).to_device(net.scale.device())));
+        tch::no_grad(|| {
+            net.scale
+                .copy_(&Tensor::from_slice(&[rms]).to_device(net.scale.device()))
+        });
         self.net = Some(net);
         self.initial = Some(flat(&self.vs));
     }
@@ -177,12 +196,19 @@ impl Direct {
     fn nll(log_var: &Tensor, e: &Tensor) -> Tensor {
         // log_var [B, P] → [B, P or 1, 1] against e² [B, J, 2]
         let lv = log_var.unsqueeze(-1);
-        let per = (e.square() / (lv.exp() * 2.0) + &lv * 0.5 + HALF_LN_2PI).sum_dim_intlist(&[1i64, 2][..], false, Kind::Float);
+        let per = (e.square() / (lv.exp() * 2.0) + &lv * 0.5 + HALF_LN_2PI).sum_dim_intlist(
+            &[1i64, 2][..],
+            false,
+            Kind::Float,
+        );
         per.mean(Kind::Float)
     }
 
     fn log_var(&self, data: &Trajectories, idx: &[usize]) -> PluginResult<Tensor> {
-        let net = self.net.as_ref().ok_or_else(|| PluginError::runtime("direct: sigma requested before fit"))?;
+        let net = self
+            .net
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("direct: sigma requested before fit"))?;
         let b = Batch::from_trajectories(data, idx, self.vs.device(), false);
         Ok(net.forward(&b.history))
     }
@@ -200,16 +226,26 @@ impl JointLoss for Direct {
         Ok(())
     }
     fn loss(&self, batch: &Batch, top: &Tensor, fwd: &Forward) -> PluginResult<Tensor> {
-        let net = self.net.as_ref().ok_or_else(|| PluginError::runtime("direct: loss before prepare"))?;
-        let future = batch.future.as_ref().ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
+        let net = self
+            .net
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("direct: loss before prepare"))?;
+        let future = batch
+            .future
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
         let e = routed_residual(self.p.model_grad, future, top, fwd);
         Ok(Self::nll(&net.forward(&batch.history), &e))
     }
 }
 
 impl Estimator for Direct {
-
-    fn fit(&mut self, train: &Trajectories, _val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+    fn fit(
+        &mut self,
+        train: &Trajectories,
+        _val: &Trajectories,
+        model: &dyn BaseModel,
+    ) -> PluginResult<()> {
         let trained_jointly = self.net.is_some() && self.initial.as_ref() != Some(&flat(&self.vs));
         if trained_jointly {
             return Ok(());
@@ -222,7 +258,9 @@ impl Estimator for Direct {
         let e_all = Tensor::from_slice(&res.iter().map(|&v| v as f32).collect::<Vec<_>>())
             .view([n as i64, j as i64, D as i64])
             .to_device(self.vs.device());
-        let mut opt = nn::Adam::default().build(&self.vs, self.p.fit_lr).map_err(torch_error)?;
+        let mut opt = nn::Adam::default()
+            .build(&self.vs, self.p.fit_lr)
+            .map_err(torch_error)?;
         let net = self.net.as_ref().expect("built above");
         let b = self.p.fit_batch;
         for epoch in 0..self.p.fit_epochs {
@@ -230,12 +268,15 @@ impl Estimator for Direct {
             let order: Vec<usize> = {
                 use rand::{seq::SliceRandom, SeedableRng};
                 let mut idx: Vec<usize> = (0..n).collect();
-                idx.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ epoch as u64));
+                idx.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(
+                    self.seed ^ epoch as u64,
+                ));
                 idx
             };
             for chunk in order.chunks(b) {
                 let batch = Batch::from_trajectories(train, chunk, self.vs.device(), false);
-                let ids = Tensor::from_slice(&chunk.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(self.vs.device());
+                let ids = Tensor::from_slice(&chunk.iter().map(|&i| i as i64).collect::<Vec<_>>())
+                    .to_device(self.vs.device());
                 let loss = Self::nll(&net.forward(&batch.history), &e_all.index_select(0, &ids));
                 opt.backward_step(&loss);
             }
@@ -253,9 +294,15 @@ impl Estimator for Direct {
             per = lv.size()[1] as usize;
             // sigma = exp(log_var / 2), clamped so that it stays finite and > 0.
             let s = (lv.to_kind(Kind::Double) * 0.5).clamp(-30.0, 30.0).exp();
-            values.extend(Vec::<f64>::try_from(s.flatten(0, -1).to_device(Device::Cpu)).map_err(torch_error)?);
+            values.extend(
+                Vec::<f64>::try_from(s.flatten(0, -1).to_device(Device::Cpu))
+                    .map_err(torch_error)?,
+            );
         }
-        Ok(Some(Sigmas { per_sample: per, values }))
+        Ok(Some(Sigmas {
+            per_sample: per,
+            values,
+        }))
     }
 }
 impl TorchEstimator for Direct {
@@ -263,4 +310,3 @@ impl TorchEstimator for Direct {
         Some(self)
     }
 }
-

@@ -43,10 +43,13 @@
 //! bit for bit by a test); `variant: consistent` alone is the configuration the study
 //! in `docs/uq-study.md` chose. [`Params::resolved`] lists both.
 use cuqds_contract::{
-    defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Trajectories, D,
+    defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas,
+    Trajectories, D,
 };
 use cuqds_contract_torch::torch_error;
-use cuqds_contract_torch::train::{derive_seed, routed_residual, Batch, Forward, JointLoss, JointOptimiser, ModelGrad};
+use cuqds_contract_torch::train::{
+    derive_seed, routed_residual, Batch, Forward, JointLoss, JointOptimiser, ModelGrad,
+};
 use cuqds_contract_torch::TorchEstimator;
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};
@@ -253,10 +256,24 @@ impl Params {
     /// `variant: consistent` the choices of the study (`docs/uq-study.md`).
     pub fn resolved(&self) -> Resolved {
         let (red, grad, refit, opt, rel, eig, scale) = match self.variant {
-            Variant::Paper => (Reduction::Sum, ModelGrad::Top, Refit::None, KernelOptimiser::Shared, 0.0, 0.0, false),
-            Variant::Consistent => {
-                (Reduction::Mean, ModelGrad::Top, Refit::Validation, KernelOptimiser::Own, 1e-3, 1e-6, true)
-            }
+            Variant::Paper => (
+                Reduction::Sum,
+                ModelGrad::Top,
+                Refit::None,
+                KernelOptimiser::Shared,
+                0.0,
+                0.0,
+                false,
+            ),
+            Variant::Consistent => (
+                Reduction::Mean,
+                ModelGrad::Top,
+                Refit::Validation,
+                KernelOptimiser::Own,
+                1e-3,
+                1e-6,
+                true,
+            ),
         };
         Resolved {
             l2_reduction: self.l2_reduction.unwrap_or(red),
@@ -289,7 +306,12 @@ const LN_2PI: f64 = 1.837_877_066_409_345_5;
 const SCALE_OFFSET: f64 = 1e-2;
 
 fn f64s(t: &Tensor) -> Vec<f64> {
-    Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default()
+    Vec::<f64>::try_from(
+        t.to_kind(Kind::Double)
+            .flatten(0, -1)
+            .to_device(Device::Cpu),
+    )
+    .unwrap_or_default()
 }
 
 /// softplus⁻¹(v − floor): the raw value whose positive transform is v.
@@ -304,7 +326,14 @@ fn inv_positive(v: f64, floor: f64) -> f64 {
 }
 
 /// Standardise flattened histories `[N, L·D]` (module docs: `standardise`).
-pub fn standardise(hist: &[f64], n: usize, l: usize, mode: Standardise, eps: f64, global: Option<&(Vec<f64>, Vec<f64>)>) -> Vec<f64> {
+pub fn standardise(
+    hist: &[f64],
+    n: usize,
+    l: usize,
+    mode: Standardise,
+    eps: f64,
+    global: Option<&(Vec<f64>, Vec<f64>)>,
+) -> Vec<f64> {
     let f = l * D;
     let mut out = hist.to_vec();
     match mode {
@@ -322,11 +351,16 @@ pub fn standardise(hist: &[f64], n: usize, l: usize, mode: Standardise, eps: f64
             for row in out.chunks_exact_mut(f).take(n) {
                 for d in 0..D {
                     let mean = (0..l).map(|t| row[t * D + d]).sum::<f64>() / l as f64;
-                    let var = (0..l).map(|t| (row[t * D + d] - mean).powi(2)).sum::<f64>() / l as f64;
+                    let var =
+                        (0..l).map(|t| (row[t * D + d] - mean).powi(2)).sum::<f64>() / l as f64;
                     let s = var.sqrt() + eps;
                     for t in 0..l {
                         // A constant coordinate (s = 0 only when eps = 0) maps to 0, not NaN.
-                        row[t * D + d] = if s > 0.0 { (row[t * D + d] - mean) / s } else { 0.0 };
+                        row[t * D + d] = if s > 0.0 {
+                            (row[t * D + d] - mean) / s
+                        } else {
+                            0.0
+                        };
                     }
                 }
             }
@@ -361,14 +395,21 @@ pub fn raw_scale_features(history: &Tensor) -> Tensor {
     let norm = |t: Tensor| t.square().sum_dim_intlist(-1, false, Kind::Double).sqrt();
     // Too short a history for a difference: 0 (the log offset alone).
     let zero = || Tensor::zeros([h.size()[0]], (Kind::Double, h.device()));
-    let last = if l >= 2 { norm(h.select(1, l - 1) - h.select(1, l - 2)) } else { zero() };
+    let last = if l >= 2 {
+        norm(h.select(1, l - 1) - h.select(1, l - 2))
+    } else {
+        zero()
+    };
     let rough = if l >= 3 {
         let d2 = h.narrow(1, 2, l - 2) - h.narrow(1, 1, l - 2) * 2.0 + h.narrow(1, 0, l - 2);
         norm(d2).mean_dim(1, false, Kind::Double)
     } else {
         zero()
     };
-    Tensor::stack(&[(last + SCALE_OFFSET).log(), (rough + SCALE_OFFSET).log()], 1)
+    Tensor::stack(
+        &[(last + SCALE_OFFSET).log(), (rough + SCALE_OFFSET).log()],
+        1,
+    )
 }
 
 /// PCA of the rows of `x` `[N, F]` from the (F×F) covariance: the top `m` components
@@ -400,14 +441,21 @@ pub fn pca_inducing_filtered(x: &Tensor, m: usize, min_eigen: f64) -> Tensor {
         return v;
     }
     let max = lam.first().copied().unwrap_or(0.0);
-    let keep = lam.iter().take_while(|&&l| l >= min_eigen * max && l > 0.0).count().max(1);
+    let keep = lam
+        .iter()
+        .take_while(|&&l| l >= min_eigen * max && l > 0.0)
+        .count()
+        .max(1);
     v.narrow(0, 0, keep as i64).contiguous()
 }
 
 /// Squared distances `[N, M]` between rows of x `[N, F]` and v `[M, F]` (f64, ≥ 0).
 fn sq_dist(x: &Tensor, v: &Tensor) -> Tensor {
     let xx = x.square().sum_dim_intlist(1, true, Kind::Double);
-    let vv = v.square().sum_dim_intlist(1, true, Kind::Double).transpose(0, 1);
+    let vv = v
+        .square()
+        .sum_dim_intlist(1, true, Kind::Double)
+        .transpose(0, 1);
     (xx + vv - x.matmul(&v.transpose(0, 1)) * 2.0).clamp_min(0.0)
 }
 
@@ -416,15 +464,25 @@ fn sq_dist(x: &Tensor, v: &Tensor) -> Tensor {
 pub fn robust_cholesky(a: &Tensor) -> PluginResult<(Tensor, f64)> {
     let m = a.size()[a.dim() - 1];
     let eye = Tensor::eye(m, (Kind::Double, a.device()));
-    let scale = a.diagonal(0, -2, -1).mean(Kind::Double).double_value(&[]).abs().max(1e-300);
+    let scale = a
+        .diagonal(0, -2, -1)
+        .mean(Kind::Double)
+        .double_value(&[])
+        .abs()
+        .max(1e-300);
     let mut jitter = 0.0;
     loop {
         let (l, info) = (a + &eye * jitter).linalg_cholesky_ex(false, false);
-        let ok = info.abs().sum(Kind::Int64).int64_value(&[]) == 0 && l.isfinite().all().int64_value(&[]) == 1;
+        let ok = info.abs().sum(Kind::Int64).int64_value(&[]) == 0
+            && l.isfinite().all().int64_value(&[]) == 1;
         if ok {
             return Ok((l, jitter));
         }
-        jitter = if jitter == 0.0 { 1e-10 * scale } else { jitter * 10.0 };
+        jitter = if jitter == 0.0 {
+            1e-10 * scale
+        } else {
+            jitter * 10.0
+        };
         if jitter > 1e-2 * scale {
             return Err(PluginError::runtime(
                 "gpr: K_MM + sigma_eps² I is not positive definite even with jitter 1e-2·mean(diag)",
@@ -443,7 +501,10 @@ struct Lengths {
 impl Lengths {
     fn fixed(l2: f64, l3: Option<f64>) -> Self {
         let t = |v: f64| Tensor::from_slice(&[v]);
-        Lengths { l2: t(l2), l3: l3.map(t) }
+        Lengths {
+            l2: t(l2),
+            l3: l3.map(t),
+        }
     }
 }
 
@@ -456,7 +517,8 @@ fn log_r(x: &Tensor, v: &Tensor, len: &Lengths) -> Tensor {
         Some(l3) => {
             let (xa, xs) = split_scale(x);
             let (va, vs) = split_scale(v);
-            sq_dist(&xa, &va) / (l2.square() * -2.0) + sq_dist(&xs, &vs) / (l3.to_device(x.device()).square() * -2.0)
+            sq_dist(&xa, &va) / (l2.square() * -2.0)
+                + sq_dist(&xs, &vs) / (l3.to_device(x.device()).square() * -2.0)
         }
     }
 }
@@ -469,7 +531,14 @@ fn split_scale(x: &Tensor) -> (Tensor, Tensor) {
 
 /// GP posterior variance `[N, P]` (module docs), for explicit parameters: used by
 /// the property tests.
-pub fn gp_variance(x: &Tensor, v: &Tensor, l1: &Tensor, l2: f64, eps: &Tensor, floor: f64) -> PluginResult<Tensor> {
+pub fn gp_variance(
+    x: &Tensor,
+    v: &Tensor,
+    l1: &Tensor,
+    l2: f64,
+    eps: &Tensor,
+    floor: f64,
+) -> PluginResult<Tensor> {
     let len = Lengths::fixed(l2, None);
     let (chol, _) = factor(v, l1, &len, eps)?;
     Ok(variance_with(&chol, x, v, l1, &len, floor))
@@ -482,7 +551,8 @@ fn factor(v: &Tensor, l1: &Tensor, len: &Lengths, eps: &Tensor) -> PluginResult<
     let m = v.size()[0];
     let r = log_r(v, v, len).exp();
     let eye = Tensor::eye(m, (Kind::Double, v.device()));
-    let a = r.unsqueeze(0) * l1.square().view([-1, 1, 1]) + eye.unsqueeze(0) * eps.square().view([-1, 1, 1]);
+    let a = r.unsqueeze(0) * l1.square().view([-1, 1, 1])
+        + eye.unsqueeze(0) * eps.square().view([-1, 1, 1]);
     robust_cholesky(&a)
 }
 
@@ -493,10 +563,18 @@ fn posterior_variance(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: &
     let l1sq = l1.square().view([-1, 1, 1]); // [P,1,1]
     let k_mx = r.transpose(0, 1).unsqueeze(0) * &l1sq; // [P, M, N]
     let w = chol.linalg_solve_triangular(&k_mx, false, true, false); // L w = K_Mx
-    l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double) // [P, N]
+    l1.square().view([-1, 1]) - w.square().sum_dim_intlist(1, false, Kind::Double)
+    // [P, N]
 }
 
-fn variance_with(chol: &Tensor, x: &Tensor, v: &Tensor, l1: &Tensor, len: &Lengths, floor: f64) -> Tensor {
+fn variance_with(
+    chol: &Tensor,
+    x: &Tensor,
+    v: &Tensor,
+    l1: &Tensor,
+    len: &Lengths,
+    floor: f64,
+) -> Tensor {
     let var = posterior_variance(chol, x, v, l1, len);
     var.clamp_min(floor).transpose(0, 1).contiguous()
 }
@@ -545,7 +623,10 @@ impl GprKernel {
     }
 
     fn lengths(&self) -> Lengths {
-        Lengths { l2: self.l2(), l3: self.l3() }
+        Lengths {
+            l2: self.l2(),
+            l3: self.l3(),
+        }
     }
 
     /// log r(x, v) `[N, M]` with the gradient of the lengthscales.
@@ -556,7 +637,9 @@ impl GprKernel {
     /// The variance floor `[1, P]`, or the absolute floor alone.
     fn clamp(&self, var: Tensor, l1: &Tensor) -> Tensor {
         if self.relative_floor > 0.0 {
-            let f = (l1.square() * self.relative_floor).clamp_min(self.var_floor).unsqueeze(0);
+            let f = (l1.square() * self.relative_floor)
+                .clamp_min(self.var_floor)
+                .unsqueeze(0);
             var.maximum(&f)
         } else {
             var.clamp_min(self.var_floor)
@@ -584,7 +667,10 @@ impl GprKernel {
 
     /// The paper's v_i = l1² mean_j r(x_i, v_j) + sigma_eps², `[B, P]`.
     fn paper_variance(&self, x: &Tensor) -> Tensor {
-        let r = self.log_r(x, &self.inducing).exp().mean_dim(1, false, Kind::Double); // [B]
+        let r = self
+            .log_r(x, &self.inducing)
+            .exp()
+            .mean_dim(1, false, Kind::Double); // [B]
         let (l1, eps) = (self.l1(), self.eps());
         r.unsqueeze(1) * l1.square().unsqueeze(0) + eps.square().unsqueeze(0)
     }
@@ -601,12 +687,17 @@ impl GprKernel {
         let sq = e.square().sum_dim_intlist(2, false, Kind::Double); // [B, J]
         let j = sq.size()[1];
         let (sq, per) = if p == 1 {
-            (sq.sum_dim_intlist(1, true, Kind::Double), (j * D as i64) as f64)
+            (
+                sq.sum_dim_intlist(1, true, Kind::Double),
+                (j * D as i64) as f64,
+            )
         } else {
             (sq, D as f64)
         };
         let nll = &sq / (&v * 2.0) + v.log() * (per / 2.0) + per / 2.0 * LN_2PI;
-        let total = nll.sum_dim_intlist(1, false, Kind::Double).mean(Kind::Double);
+        let total = nll
+            .sum_dim_intlist(1, false, Kind::Double)
+            .mean(Kind::Double);
         Ok(match self.reduction {
             Reduction::Sum => total,
             Reduction::Mean => total / (j * D as i64) as f64,
@@ -668,7 +759,14 @@ impl Gpr {
     /// Standardised flattened inputs of `data` as a `[N, F]` f64 tensor (F = L·D, + 2
     /// scale features).
     pub fn inputs(&self, data: &Trajectories) -> Tensor {
-        let x = standardise(&data.history, data.len(), data.obs_len, self.p.standardise, self.p.std_eps, self.global.as_ref());
+        let x = standardise(
+            &data.history,
+            data.len(),
+            data.obs_len,
+            self.p.standardise,
+            self.p.std_eps,
+            self.global.as_ref(),
+        );
         let x = Tensor::from_slice(&x)
             .view([data.len() as i64, (data.obs_len * D) as i64])
             .to_device(self.vs.device());
@@ -687,7 +785,8 @@ impl Gpr {
         match &self.scale_stats {
             Some((mean, std)) => {
                 let dev = s.device();
-                (s - Tensor::from_slice(mean).to_device(dev)) / Tensor::from_slice(std).to_device(dev)
+                (s - Tensor::from_slice(mean).to_device(dev))
+                    / Tensor::from_slice(std).to_device(dev)
             }
             None => s,
         }
@@ -702,7 +801,8 @@ impl Gpr {
             Standardise::None => h.shallow_clone(),
             Standardise::PerSample => {
                 let mean = h.mean_dim(1, true, Kind::Double);
-                let std = (&h - &mean).square().mean_dim(1, true, Kind::Double).sqrt() + self.p.std_eps;
+                let std =
+                    (&h - &mean).square().mean_dim(1, true, Kind::Double).sqrt() + self.p.std_eps;
                 (&h - mean) / std
             }
             Standardise::Global => match &self.global {
@@ -710,7 +810,8 @@ impl Gpr {
                     let dev = h.device();
                     let shape = h.size();
                     let m = Tensor::from_slice(mean).to_device(dev).view(&shape[1..]);
-                    let s = Tensor::from_slice(std).to_device(dev).view(&shape[1..]) + self.p.std_eps;
+                    let s =
+                        Tensor::from_slice(std).to_device(dev).view(&shape[1..]) + self.p.std_eps;
                     (&h - m) / s
                 }
                 None => h.shallow_clone(),
@@ -734,7 +835,10 @@ impl Gpr {
         let n = n_all.min(self.p.fit_samples);
         let idx: Vec<usize> = (0..n).map(|k| k * n_all / n).collect();
         let sub = train.select(&idx);
-        let res: Vec<f64> = idx.iter().flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied()).collect();
+        let res: Vec<f64> = idx
+            .iter()
+            .flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied())
+            .collect();
         if self.p.standardise == Standardise::Global {
             self.global = Some(column_stats(&sub.history, f));
         }
@@ -756,17 +860,30 @@ impl Gpr {
             }
         }
         let per = if p == 1 { (n * j) as f64 } else { n as f64 };
-        let r_mean = log_r(&x, &inducing, &len).exp().mean(Kind::Double).double_value(&[]).max(1e-6);
+        let r_mean = log_r(&x, &inducing, &len)
+            .exp()
+            .mean(Kind::Double)
+            .double_value(&[])
+            .max(1e-6);
         let floor = self.p.param_floor;
         let (l1_init, eps_init) = self.init_scales(&var, per, r_mean);
         let mut vs = nn::VarStore::new(self.vs.device());
         let init = |vals: Vec<f64>| Tensor::from_slice(&vals);
         let raw_l1 = vs.root().var_copy("raw_l1", &init(l1_init));
-        let raw_l2 = vs.root().var_copy("raw_l2", &init(vec![inv_positive(len.l2.double_value(&[0]), floor)]));
+        let raw_l2 = vs.root().var_copy(
+            "raw_l2",
+            &init(vec![inv_positive(len.l2.double_value(&[0]), floor)]),
+        );
         let raw_eps = vs.root().var_copy("raw_eps", &init(eps_init));
-        let raw_l3 = len.l3.as_ref().map(|l3| vs.root().var_copy("raw_l3", &init(vec![inv_positive(l3.double_value(&[0]), floor)])));
+        let raw_l3 = len.l3.as_ref().map(|l3| {
+            vs.root().var_copy(
+                "raw_l3",
+                &init(vec![inv_positive(l3.double_value(&[0]), floor)]),
+            )
+        });
         // w = 0: the noise starts homoscedastic.
-        let noise_w = (self.r.noise == Noise::Scale && self.r.scale_features).then(|| vs.root().var_copy("noise_w", &init(vec![0.0, 0.0])));
+        let noise_w = (self.r.noise == Noise::Scale && self.r.scale_features)
+            .then(|| vs.root().var_copy("noise_w", &init(vec![0.0, 0.0])));
         // Variables are created as f32; the kernel works in f64 (converted in place, so
         // the handles above stay valid).
         vs.double();
@@ -813,10 +930,21 @@ impl Gpr {
     fn initial_lengths(&self, x: &Tensor) -> Lengths {
         let n = x.size()[0] as usize;
         let pairs = 2000.min(n * (n - 1) / 2).max(1);
-        let a = Tensor::from_slice(&(0..pairs).map(|k| ((k * 7919) % n) as i64).collect::<Vec<_>>());
-        let b = Tensor::from_slice(&(0..pairs).map(|k| ((k * 104_729 + 1) % n) as i64).collect::<Vec<_>>());
+        let a = Tensor::from_slice(
+            &(0..pairs)
+                .map(|k| ((k * 7919) % n) as i64)
+                .collect::<Vec<_>>(),
+        );
+        let b = Tensor::from_slice(
+            &(0..pairs)
+                .map(|k| ((k * 104_729 + 1) % n) as i64)
+                .collect::<Vec<_>>(),
+        );
         let median_dist = |x: &Tensor| {
-            let d = (x.index_select(0, &a) - x.index_select(0, &b)).square().sum_dim_intlist(1, false, Kind::Double).sqrt();
+            let d = (x.index_select(0, &a) - x.index_select(0, &b))
+                .square()
+                .sum_dim_intlist(1, false, Kind::Double)
+                .sqrt();
             d.median().double_value(&[]).max(1e-3)
         };
         if self.r.scale_features {
@@ -833,9 +961,19 @@ impl Gpr {
     /// away from the inducing points.
     fn init_scales(&self, var: &[f64], per: f64, r_mean: f64) -> (Vec<f64>, Vec<f64>) {
         let floor = self.p.param_floor;
-        let r = if self.p.variant == Variant::Paper { r_mean } else { 1.0 };
-        let l1 = var.iter().map(|v| inv_positive((0.9 * v / per / r).sqrt().max(2.0 * floor), floor)).collect();
-        let eps = var.iter().map(|v| inv_positive((0.1 * v / per).sqrt().max(2.0 * floor), floor)).collect();
+        let r = if self.p.variant == Variant::Paper {
+            r_mean
+        } else {
+            1.0
+        };
+        let l1 = var
+            .iter()
+            .map(|v| inv_positive((0.9 * v / per / r).sqrt().max(2.0 * floor), floor))
+            .collect();
+        let eps = var
+            .iter()
+            .map(|v| inv_positive((0.1 * v / per).sqrt().max(2.0 * floor), floor))
+            .collect();
         (l1, eps)
     }
 
@@ -852,16 +990,22 @@ impl Gpr {
         let sub = data.select(&idx);
         let x = self.inputs(&sub);
         let (j, b) = (data.pred_len, self.p.fit_batch.min(n));
-        let res: Vec<f64> = idx.iter().flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied()).collect();
+        let res: Vec<f64> = idx
+            .iter()
+            .flat_map(|&i| residuals[i * j * D..(i + 1) * j * D].iter().copied())
+            .collect();
         let e = Tensor::from_slice(&res)
             .view([n as i64, j as i64, D as i64])
             .to_device(self.vs.device());
-        let mut opt = nn::Adam::default().build(&self.vs, self.p.fit_lr).map_err(torch_error)?;
+        let mut opt = nn::Adam::default()
+            .build(&self.vs, self.p.fit_lr)
+            .map_err(torch_error)?;
         let mut start = 0usize;
         for _ in 0..self.p.fit_steps {
             // Sequential minibatches over the fixed subsample: deterministic.
-            let ids = Tensor::from_slice(&(0..b).map(|t| ((start + t) % n) as i64).collect::<Vec<_>>())
-                .to_device(self.vs.device());
+            let ids =
+                Tensor::from_slice(&(0..b).map(|t| ((start + t) % n) as i64).collect::<Vec<_>>())
+                    .to_device(self.vs.device());
             start = (start + b) % n;
             let loss = k.loss(&x.index_select(0, &ids), &e.index_select(0, &ids))?;
             opt.backward_step(&loss);
@@ -880,15 +1024,28 @@ impl Gpr {
         let (l1, eps) = (k.l1(), k.eps());
         let len = k.lengths();
         let now = k.values();
-        let stale = self.cache.borrow().as_ref().is_none_or(|(vals, _, _)| *vals != now);
+        let stale = self
+            .cache
+            .borrow()
+            .as_ref()
+            .is_none_or(|(vals, _, _)| *vals != now);
         if stale {
             let (chol, jitter) = factor(&k.inducing, &l1, &len, &eps)?;
             self.cache.replace(Some((now, chol, jitter)));
         }
         let cache = self.cache.borrow();
         let chol = &cache.as_ref().expect("factor cached above").1;
-        let var = k.clamp(posterior_variance(chol, x, &k.inducing, &l1, &len).transpose(0, 1), &l1).contiguous();
-        Ok(if self.r.predictive_noise { var + k.noise(x) } else { var })
+        let var = k
+            .clamp(
+                posterior_variance(chol, x, &k.inducing, &l1, &len).transpose(0, 1),
+                &l1,
+            )
+            .contiguous();
+        Ok(if self.r.predictive_noise {
+            var + k.noise(x)
+        } else {
+            var
+        })
     }
 
     /// The fit report: trained parameters, the jitter used, and how raw sigma fits the
@@ -931,7 +1088,10 @@ impl Gpr {
             let coords = res.len().max(1) as f64;
             r.push(("val_z2_mean".to_string(), z2 / coords));
             r.push(("val_cover_1sigma".to_string(), inside as f64 / coords));
-            r.push(("val_box_cover_q1".to_string(), boxed as f64 / val.len() as f64));
+            r.push((
+                "val_box_cover_q1".to_string(),
+                boxed as f64 / val.len() as f64,
+            ));
         }
         if let Some((_, _, jitter)) = self.cache.borrow().as_ref() {
             r.push(("jitter_test".to_string(), *jitter));
@@ -960,7 +1120,11 @@ pub(crate) fn naive_residuals(train: &Trajectories) -> Vec<f64> {
         let h = train.history_of(i);
         let n = h.len();
         let (x, y) = (h[n - 2], h[n - 1]);
-        let (vx, vy) = if n >= 4 { (x - h[n - 4], y - h[n - 3]) } else { (0.0, 0.0) };
+        let (vx, vy) = if n >= 4 {
+            (x - h[n - 4], y - h[n - 3])
+        } else {
+            (0.0, 0.0)
+        };
         for (j, p) in train.future_of(i).chunks_exact(D).enumerate() {
             let t = (j + 1) as f64;
             out.push(p[0] - (x + t * vx));
@@ -1002,13 +1166,20 @@ impl JointLoss for Gpr {
     fn optimiser(&self) -> JointOptimiser {
         match self.r.optimiser {
             KernelOptimiser::Shared => JointOptimiser::Shared,
-            KernelOptimiser::Own => JointOptimiser::Own { lr: self.r.kernel_lr },
+            KernelOptimiser::Own => JointOptimiser::Own {
+                lr: self.r.kernel_lr,
+            },
         }
     }
 }
 
 impl Estimator for Gpr {
-    fn fit(&mut self, train: &Trajectories, val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+    fn fit(
+        &mut self,
+        train: &Trajectories,
+        val: &Trajectories,
+        model: &dyn BaseModel,
+    ) -> PluginResult<()> {
         let trained = match (&self.kernel, &self.initial) {
             (Some(k), Some(init)) => k.values() != *init,
             _ => false,
@@ -1055,8 +1226,8 @@ impl TorchEstimator for Gpr {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::super::test_support::{golden_data, stream, Stay};
+    use super::*;
     use proptest::prelude::*;
 
     const GOLDEN_PAPER_SIGMA: u64 = 0x9323_f222_6336_5ae6;
@@ -1064,7 +1235,9 @@ mod tests {
     /// Plain-Rust f64 reference of the test-time variance (tests only).
     fn reference(x: &[f64], v: &[Vec<f64>], l1: f64, l2: f64, eps: f64) -> f64 {
         let k = |a: &[f64], b: &[f64]| {
-            l1 * l1 * (-a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>() / (2.0 * l2 * l2)).exp()
+            l1 * l1
+                * (-a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>() / (2.0 * l2 * l2))
+                    .exp()
         };
         let m = v.len();
         let mut a = vec![vec![0.0; m]; m];
@@ -1101,9 +1274,16 @@ mod tests {
     }
 
     fn var1(x: &[f64], v: &[Vec<f64>], l1: f64, l2: f64, eps: f64) -> f64 {
-        gp_variance(&tensor(&[x.to_vec()]), &tensor(v), &Tensor::from_slice(&[l1]), l2, &Tensor::from_slice(&[eps]), 0.0)
-            .unwrap()
-            .double_value(&[0, 0])
+        gp_variance(
+            &tensor(&[x.to_vec()]),
+            &tensor(v),
+            &Tensor::from_slice(&[l1]),
+            l2,
+            &Tensor::from_slice(&[eps]),
+            0.0,
+        )
+        .unwrap()
+        .double_value(&[0, 0])
     }
 
     fn setup() -> impl Strategy<Value = (Vec<f64>, Vec<Vec<f64>>, f64, f64, f64)> {
@@ -1154,26 +1334,52 @@ mod tests {
     #[test]
     fn rank_deficient_inducing_set_survives() {
         // The same point three times and a tiny noise: K_MM is singular up to eps².
-        let v = vec![vec![1.0, 2.0], vec![1.0, 2.0], vec![1.0, 2.0], vec![0.0, 0.0]];
+        let v = vec![
+            vec![1.0, 2.0],
+            vec![1.0, 2.0],
+            vec![1.0, 2.0],
+            vec![0.0, 0.0],
+        ];
         let s = var1(&[1.0, 2.0], &v, 1.0, 1.0, 1e-9);
         assert!(s.is_finite() && (0.0..=1.0).contains(&s), "{s}");
-        let with_noise = gp_variance(&tensor(&[vec![1.0, 2.0]]), &tensor(&v), &Tensor::from_slice(&[1.0]), 1.0, &Tensor::from_slice(&[0.0]), 1e-9);
-        assert!(with_noise.is_ok(), "zero noise needs jitter but must not fail");
+        let with_noise = gp_variance(
+            &tensor(&[vec![1.0, 2.0]]),
+            &tensor(&v),
+            &Tensor::from_slice(&[1.0]),
+            1.0,
+            &Tensor::from_slice(&[0.0]),
+            1e-9,
+        );
+        assert!(
+            with_noise.is_ok(),
+            "zero noise needs jitter but must not fail"
+        );
     }
 
     #[test]
     fn pca_inducing_spans_the_top_components() {
         // Data along the x axis with variance 4, y small: the first inducing vector is ±(2, 0).
-        let rows: Vec<f64> = (0..400).flat_map(|i| [if i % 2 == 0 { 2.0 } else { -2.0 }, if i % 4 < 2 { 0.1 } else { -0.1 }]).collect();
+        let rows: Vec<f64> = (0..400)
+            .flat_map(|i| {
+                [
+                    if i % 2 == 0 { 2.0 } else { -2.0 },
+                    if i % 4 < 2 { 0.1 } else { -0.1 },
+                ]
+            })
+            .collect();
         let x = Tensor::from_slice(&rows).view([400, 2]);
         let v = f64s(&pca_inducing(&x, 2));
-        assert!((v[0].abs() - 2.0).abs() < 1e-9 && v[1].abs() < 1e-9, "{v:?}");
+        assert!(
+            (v[0].abs() - 2.0).abs() < 1e-9 && v[1].abs() < 1e-9,
+            "{v:?}"
+        );
         assert!((v[3].abs() - 0.1).abs() < 1e-9, "{v:?}");
     }
 
-
     fn fnv(values: &[f64]) -> u64 {
-        values.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| (h ^ v.to_bits()).wrapping_mul(0x100_0000_01b3))
+        values.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| {
+            (h ^ v.to_bits()).wrapping_mul(0x100_0000_01b3)
+        })
     }
 
     /// `variant: paper` is the estimator as it was before the consistent variant was
@@ -1182,16 +1388,27 @@ mod tests {
     fn paper_variant_sigma_is_unchanged_bit_for_bit() {
         tch::set_num_threads(1);
         let (train, test) = (golden_data(600), golden_data(50));
-        let paper = Params { variant: Variant::Paper, ..Params::default() };
+        let paper = Params {
+            variant: Variant::Paper,
+            ..Params::default()
+        };
         let mut g = Gpr::new(paper, 3);
         g.fit(&train, &golden_data(0), &Stay).unwrap();
-        let s = g.sigma(&test, &Stay.predict(&test).unwrap()).unwrap().unwrap();
+        let s = g
+            .sigma(&test, &Stay.predict(&test).unwrap())
+            .unwrap()
+            .unwrap();
         println!("golden {:#x} first {:?}", fnv(&s.values), &s.values[..3]);
         assert_eq!(fnv(&s.values), GOLDEN_PAPER_SIGMA);
     }
 
     fn consistent(per_step: bool, scale: bool) -> Params {
-        Params { variant: Variant::Consistent, per_step, scale_features: Some(scale), ..Params::default() }
+        Params {
+            variant: Variant::Consistent,
+            per_step,
+            scale_features: Some(scale),
+            ..Params::default()
+        }
     }
 
     /// A consistent gpr prepared on `data` (not optimised) with raw parameters
@@ -1203,7 +1420,11 @@ mod tests {
         let k = g.kernel.as_ref().unwrap();
         tch::no_grad(|| {
             let mut l3 = k.raw_l3.as_ref().map(Tensor::shallow_clone);
-            for (t, v) in [&k.raw_l1, &k.raw_l2, &k.raw_eps].into_iter().zip(raw).chain(l3.iter_mut().map(|t| (&*t, raw[3]))) {
+            for (t, v) in [&k.raw_l1, &k.raw_l2, &k.raw_eps]
+                .into_iter()
+                .zip(raw)
+                .chain(l3.iter_mut().map(|t| (&*t, raw[3])))
+            {
                 let _ = t.shallow_clone().fill_(v);
             }
         });
@@ -1248,13 +1469,25 @@ mod tests {
         let e = Tensor::from_slice(&res).view([50, 6, 2]);
         for variant in [Variant::Paper, Variant::Consistent] {
             let loss = |red| {
-                let p = Params { variant, l2_reduction: Some(red), ..Params::default() };
+                let p = Params {
+                    variant,
+                    l2_reduction: Some(red),
+                    ..Params::default()
+                };
                 let mut g = Gpr::new(p, 1);
                 g.prepare(&data, &res).unwrap();
-                g.kernel.as_ref().unwrap().loss(&g.inputs(&data), &e).unwrap().double_value(&[])
+                g.kernel
+                    .as_ref()
+                    .unwrap()
+                    .loss(&g.inputs(&data), &e)
+                    .unwrap()
+                    .double_value(&[])
             };
             let (sum, mean) = (loss(Reduction::Sum), loss(Reduction::Mean));
-            assert!((sum / 12.0 - mean).abs() <= 1e-12 * sum.abs(), "{variant:?}: {sum} / 12 vs {mean}");
+            assert!(
+                (sum / 12.0 - mean).abs() <= 1e-12 * sum.abs(),
+                "{variant:?}: {sum} / 12 vs {mean}"
+            );
         }
     }
 
@@ -1265,7 +1498,14 @@ mod tests {
         let data = golden_data(300);
         let res = top_mode_residuals(&data, &Stay.predict(&data).unwrap());
         let m = |eig| {
-            let mut g = Gpr::new(Params { variant: Variant::Paper, pca_min_eigen: Some(eig), ..Params::default() }, 1);
+            let mut g = Gpr::new(
+                Params {
+                    variant: Variant::Paper,
+                    pca_min_eigen: Some(eig),
+                    ..Params::default()
+                },
+                1,
+            );
             g.prepare(&data, &res).unwrap();
             g.kernel.as_ref().unwrap().inducing.size()[0]
         };
@@ -1310,19 +1550,43 @@ mod tests {
             let mut g = Gpr::new(p, 1);
             g.fit(&train, &val, &Stay).unwrap();
             let s = g.sigma(&test, &preds).unwrap().unwrap().values;
-            let z2 = res.chunks_exact(12).zip(&s).map(|(e, s)| e.iter().map(|v| (v / s).powi(2)).sum::<f64>() / 12.0).sum::<f64>() / s.len() as f64;
+            let z2 = res
+                .chunks_exact(12)
+                .zip(&s)
+                .map(|(e, s)| e.iter().map(|v| (v / s).powi(2)).sum::<f64>() / 12.0)
+                .sum::<f64>()
+                / s.len() as f64;
             (spearman(&s, &err), z2)
         };
-        let (rho_s, z2_s) = fitted(Params { variant: Variant::Consistent, ..Params::default() });
-        let (rho_c, z2_c) = fitted(Params { variant: Variant::Consistent, noise: Some(Noise::Constant), ..Params::default() });
-        let (rho_p, z2_p) = fitted(Params { variant: Variant::Paper, ..Params::default() });
+        let (rho_s, z2_s) = fitted(Params {
+            variant: Variant::Consistent,
+            ..Params::default()
+        });
+        let (rho_c, z2_c) = fitted(Params {
+            variant: Variant::Consistent,
+            noise: Some(Noise::Constant),
+            ..Params::default()
+        });
+        let (rho_p, z2_p) = fitted(Params {
+            variant: Variant::Paper,
+            ..Params::default()
+        });
         println!("rho: consistent {rho_s:.3}, with constant noise {rho_c:.3}, paper {rho_p:.3}; E z²: {z2_s:.3}, {z2_c:.3}, {z2_p:.3}");
         for z2 in [z2_s, z2_c] {
             assert!((0.8..1.25).contains(&z2), "consistent: E z² = {z2}");
         }
-        assert!(!(0.8..1.25).contains(&z2_p), "paper: E z² = {z2_p} (its scale is not fitted)");
-        assert!(rho_s > 0.8, "consistent with heteroscedastic noise: rank correlation {rho_s}");
-        assert!(rho_c < 0.2, "the posterior variance alone does not rank these errors: {rho_c}");
+        assert!(
+            !(0.8..1.25).contains(&z2_p),
+            "paper: E z² = {z2_p} (its scale is not fitted)"
+        );
+        assert!(
+            rho_s > 0.8,
+            "consistent with heteroscedastic noise: rank correlation {rho_s}"
+        );
+        assert!(
+            rho_c < 0.2,
+            "the posterior variance alone does not rank these errors: {rho_c}"
+        );
     }
 
     fn magnitude_of(e: &[f64]) -> f64 {
@@ -1335,26 +1599,46 @@ mod tests {
         let build = |yaml: &str| {
             let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
             let ctx = BuildCtx::standalone("estimator");
-            crate::ESTIMATORS.build(&spec, &ctx).err().map(|e| e.to_string())
+            crate::ESTIMATORS
+                .build(&spec, &ctx)
+                .err()
+                .map(|e| e.to_string())
         };
         assert_eq!(build("{name: gpr}"), None);
         assert_eq!(build("{name: gpr, params: {variant: paper}}"), None);
         // Without scale features the consistent default falls back to constant noise.
         assert_eq!(build("{name: gpr, params: {scale_features: false}}"), None);
         let e = build("{name: gpr, params: {scale_features: false, noise: scale}}").unwrap();
-        assert!(e.contains("estimator.params.noise") && e.contains("scale_features: true"), "{e}");
-        let e = build("{name: gpr, params: {variant: paper, scale_features: true, noise: scale}}").unwrap();
-        assert!(e.contains("estimator.params.noise") && e.contains("variant: paper"), "{e}");
+        assert!(
+            e.contains("estimator.params.noise") && e.contains("scale_features: true"),
+            "{e}"
+        );
+        let e = build("{name: gpr, params: {variant: paper, scale_features: true, noise: scale}}")
+            .unwrap();
+        assert!(
+            e.contains("estimator.params.noise") && e.contains("variant: paper"),
+            "{e}"
+        );
     }
 
     #[test]
     fn kmeans_inducing_variables_give_a_finite_sigma() {
         let data = golden_data(200);
-        let mut g = Gpr::new(Params { inducing: Inducing::Kmeans, inducing_points: 40, ..Params::default() }, 2);
+        let mut g = Gpr::new(
+            Params {
+                inducing: Inducing::Kmeans,
+                inducing_points: 40,
+                ..Params::default()
+            },
+            2,
+        );
         g.fit(&data, &golden_data(0), &Stay).unwrap();
         // 40 centroids of the 18 input features (more than PCA's 18 components).
         assert_eq!(g.kernel.as_ref().unwrap().inducing.size(), [40, 18]);
-        let s = g.sigma(&data, &Stay.predict(&data).unwrap()).unwrap().unwrap();
+        let s = g
+            .sigma(&data, &Stay.predict(&data).unwrap())
+            .unwrap()
+            .unwrap();
         assert!(s.values.iter().all(|v| v.is_finite() && *v > 0.0));
     }
 

@@ -1,7 +1,9 @@
 //! `none`: no estimator — the base model alone; calibrated metrics are not reported
 //! (SPEC §5).
+use cuqds_contract::{
+    defaults, Estimator, Plugin, PluginResult, Predictions, Sigmas, Trajectories,
+};
 use cuqds_contract_torch::TorchEstimator;
-use cuqds_contract::{defaults, Estimator, Plugin, PluginResult, Predictions, Sigmas, Trajectories};
 
 pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
     summary: "no uncertainty: the base model alone (accuracy metrics only)",
@@ -24,4 +26,3 @@ impl Estimator for NoEstimator {
     }
 }
 impl TorchEstimator for NoEstimator {}
-

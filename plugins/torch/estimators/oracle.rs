@@ -16,7 +16,8 @@ use cuqds_contract_torch::TorchEstimator;
 use serde::{Deserialize, Serialize};
 
 pub const PLUGIN: Plugin<dyn TorchEstimator> = Plugin {
-    summary: "sigma from the synthetic generator's own noise model (a ceiling; synthetic data only)",
+    summary:
+        "sigma from the synthetic generator's own noise model (a ceiling; synthetic data only)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let _: Params = ctx.params(raw)?;

@@ -29,8 +29,8 @@
 //!   outcomes of steps < t only. The window carries over from training to validation
 //!   to test, which are consecutive in time.
 use cuqds_contract::{
-    defaults, BaseModel, Estimator, OnlineEstimator, Plugin, PluginError, PluginResult, Predictions, Sigmas, Stage,
-    Trajectories, D,
+    defaults, BaseModel, Estimator, OnlineEstimator, Plugin, PluginError, PluginResult,
+    Predictions, Sigmas, Stage, Trajectories, D,
 };
 use cuqds_contract_torch::torch_error;
 use cuqds_contract_torch::train::{Batch, Forward, JointLoss};
@@ -188,13 +188,25 @@ impl SpciEstimator {
     }
 
     fn sigma_now(&self) -> f64 {
-        let z = self.bias + self.features().iter().zip(&self.weights).map(|(f, w)| f * w).sum::<f64>();
+        let z = self.bias
+            + self
+                .features()
+                .iter()
+                .zip(&self.weights)
+                .map(|(f, w)| f * w)
+                .sum::<f64>();
         self.scale * (softplus(z) + self.p.floor)
     }
 
     /// Fit the head post hoc on `stream`'s residuals (magnitudes `mags`, squared norms
     /// `sq`), whose window starts from `before` (raw magnitudes, newest last).
-    fn fit_head(&mut self, before: &[f64], mags: &[f64], sq: &[f64], jd: usize) -> PluginResult<()> {
+    fn fit_head(
+        &mut self,
+        before: &[f64],
+        mags: &[f64],
+        sq: &[f64],
+        jd: usize,
+    ) -> PluginResult<()> {
         let n = mags.len();
         self.scale = (mags.iter().sum::<f64>() / n.max(1) as f64).max(1e-9);
         let w = self.p.window;
@@ -203,11 +215,18 @@ impl SpciEstimator {
         let xt = Tensor::from_slice(&x).view([n as i64, w as i64]);
         let st = Tensor::from_slice(sq) / (self.scale * self.scale);
         let mut vs = nn::VarStore::new(Device::Cpu);
-        let b = vs.root().var_copy("bias", &Tensor::from_slice(&[initial_bias()]));
-        let wt = vs.root().var_copy("weights", &Tensor::zeros([w as i64], (Kind::Double, Device::Cpu)));
+        let b = vs
+            .root()
+            .var_copy("bias", &Tensor::from_slice(&[initial_bias()]));
+        let wt = vs.root().var_copy(
+            "weights",
+            &Tensor::zeros([w as i64], (Kind::Double, Device::Cpu)),
+        );
         // Variables are created as f32; converting in place keeps the handles valid.
         vs.double();
-        let mut opt = nn::Adam::default().build(&vs, self.p.lr).map_err(torch_error)?;
+        let mut opt = nn::Adam::default()
+            .build(&vs, self.p.lr)
+            .map_err(torch_error)?;
         for _ in 0..self.p.steps {
             let sigma = (xt.matmul(&wt) + &b).softplus() + self.p.floor;
             opt.backward_step(&nll(&st, &sigma, jd));
@@ -232,13 +251,17 @@ impl SpciEstimator {
         let w = self.p.window;
         let before: Vec<f64> = head.window.borrow().iter().copied().collect();
         let x = causal_features(&before, mags, w);
-        let xt = Tensor::from_slice(&x).view([mags.len() as i64, w as i64]).to_device(head.weights.device());
+        let xt = Tensor::from_slice(&x)
+            .view([mags.len() as i64, w as i64])
+            .to_device(head.weights.device());
         (xt.matmul(&head.weights) + &head.bias).softplus() + self.p.floor
     }
 }
 
 fn squared_norms(res: &[f64], jd: usize) -> Vec<f64> {
-    res.chunks_exact(jd).map(|e| e.iter().map(|v| v * v).sum::<f64>()).collect()
+    res.chunks_exact(jd)
+        .map(|e| e.iter().map(|v| v * v).sum::<f64>())
+        .collect()
 }
 
 impl JointLoss for SpciEstimator {
@@ -255,21 +278,40 @@ impl JointLoss for SpciEstimator {
         let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
         self.scale = (mags.iter().sum::<f64>() / mags.len().max(1) as f64).max(1e-9);
         let mut vs = nn::VarStore::new(self.vs.device());
-        let bias = vs.root().var_copy("bias", &Tensor::from_slice(&[initial_bias()]));
-        let weights = vs.root().var_copy("weights", &Tensor::zeros([self.p.window as i64], (Kind::Double, Device::Cpu)));
+        let bias = vs
+            .root()
+            .var_copy("bias", &Tensor::from_slice(&[initial_bias()]));
+        let weights = vs.root().var_copy(
+            "weights",
+            &Tensor::zeros([self.p.window as i64], (Kind::Double, Device::Cpu)),
+        );
         vs.double();
         self.vs = vs;
-        self.head = Some(JointHead { bias, weights, window: RefCell::new(VecDeque::new()) });
+        self.head = Some(JointHead {
+            bias,
+            weights,
+            window: RefCell::new(VecDeque::new()),
+        });
         Ok(())
     }
     fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
-        let head = self.head.as_ref().ok_or_else(|| PluginError::runtime("spci: loss before prepare"))?;
-        let future = batch.future.as_ref().ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
+        let head = self
+            .head
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("spci: loss before prepare"))?;
+        let future = batch
+            .future
+            .as_ref()
+            .ok_or_else(|| PluginError::runtime("a training batch without futures"))?;
         // The KLD / Gaussian-NLL term on the top mode's residual, attached to the model.
         let e = (future - top).to_kind(Kind::Double) / self.scale;
-        let sq = e.square().sum_dim_intlist(&[1i64, 2][..], false, Kind::Double); // [B]
+        let sq = e
+            .square()
+            .sum_dim_intlist(&[1i64, 2][..], false, Kind::Double); // [B]
         let jd = (e.size()[1] * e.size()[2]) as usize;
-        let mags: Vec<f64> = Vec::<f64>::try_from((sq.detach() / jd as f64).sqrt().to_device(Device::Cpu)).map_err(torch_error)?;
+        let mags: Vec<f64> =
+            Vec::<f64>::try_from((sq.detach() / jd as f64).sqrt().to_device(Device::Cpu))
+                .map_err(torch_error)?;
         let sigma = self.batch_sigma(head, &mags);
         if top.requires_grad() {
             // A training step: these outcomes are now in the past of the next batch.
@@ -284,7 +326,12 @@ impl JointLoss for SpciEstimator {
 }
 
 impl Estimator for SpciEstimator {
-    fn fit(&mut self, train: &Trajectories, val: &Trajectories, model: &dyn BaseModel) -> PluginResult<()> {
+    fn fit(
+        &mut self,
+        train: &Trajectories,
+        val: &Trajectories,
+        model: &dyn BaseModel,
+    ) -> PluginResult<()> {
         let jd = train.pred_len * D;
         let train_res = super::gpr::top_mode_residuals(train, &model.predict(train)?);
         let train_mags: Vec<f64> = train_res.chunks_exact(jd).map(magnitude).collect();
@@ -292,7 +339,8 @@ impl Estimator for SpciEstimator {
         if self.trained_jointly() {
             let head = self.head.as_ref().expect("trained jointly");
             self.bias = head.bias.double_value(&[0]);
-            self.weights = Vec::<f64>::try_from(head.weights.detach()).unwrap_or_else(|_| vec![0.0; w]);
+            self.weights =
+                Vec::<f64>::try_from(head.weights.detach()).unwrap_or_else(|_| vec![0.0; w]);
         } else if self.p.fit_on == FitOn::Validation && !val.is_empty() {
             let res = super::gpr::top_mode_residuals(val, &model.predict(val)?);
             let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
@@ -324,9 +372,15 @@ impl Estimator for SpciEstimator {
             ("scale".to_string(), self.scale),
             ("bias".to_string(), self.bias),
             ("weight_sum".to_string(), self.weights.iter().sum()),
-            ("weight_newest".to_string(), self.weights.first().copied().unwrap_or(0.0)),
+            (
+                "weight_newest".to_string(),
+                self.weights.first().copied().unwrap_or(0.0),
+            ),
         ];
-        r.push(("trained_jointly".to_string(), f64::from(u8::from(self.trained_jointly()))));
+        r.push((
+            "trained_jointly".to_string(),
+            f64::from(u8::from(self.trained_jointly())),
+        ));
         r
     }
 }
@@ -357,7 +411,10 @@ mod tests {
     use super::*;
 
     fn fitted() -> SpciEstimator {
-        let mut e = SpciEstimator::new(Params { window: 5, ..Params::default() });
+        let mut e = SpciEstimator::new(Params {
+            window: 5,
+            ..Params::default()
+        });
         e.scale = 2.0;
         e.bias = 0.1;
         e.weights = vec![0.5, 0.2, 0.1, 0.05, 0.0];
@@ -366,7 +423,15 @@ mod tests {
 
     /// sigma along a stream of `outcomes`, from a copy of `e`'s online state.
     fn stream_sigmas(e: &SpciEstimator, outcomes: &[Vec<f64>]) -> Vec<f64> {
-        let mut e = SpciEstimator { p: e.p.clone(), scale: e.scale, bias: e.bias, weights: e.weights.clone(), recent: e.recent.clone(), vs: nn::VarStore::new(Device::Cpu), head: None };
+        let mut e = SpciEstimator {
+            p: e.p.clone(),
+            scale: e.scale,
+            bias: e.bias,
+            weights: e.weights.clone(),
+            recent: e.recent.clone(),
+            vs: nn::VarStore::new(Device::Cpu),
+            head: None,
+        };
         e.begin_stream(Stage::Test);
         outcomes
             .iter()
@@ -380,12 +445,18 @@ mod tests {
 
     /// Reversing the outcomes from step t on leaves sigma_0..=sigma_t unchanged.
     fn assert_causal(e: &SpciEstimator, n: usize) -> Vec<f64> {
-        let outcomes: Vec<Vec<f64>> = (0..n).map(|i| vec![((i * 7919) % 13) as f64 / 3.0, 1.0]).collect();
+        let outcomes: Vec<Vec<f64>> = (0..n)
+            .map(|i| vec![((i * 7919) % 13) as f64 / 3.0, 1.0])
+            .collect();
         let base = stream_sigmas(e, &outcomes);
         for t in [0, 1, n / 2, n - 1] {
             let mut shuffled = outcomes.clone();
             shuffled[t..].reverse();
-            assert_eq!(base[..=t], stream_sigmas(e, &shuffled)[..=t], "sigma_{t} saw a future outcome");
+            assert_eq!(
+                base[..=t],
+                stream_sigmas(e, &shuffled)[..=t],
+                "sigma_{t} saw a future outcome"
+            );
         }
         base
     }
@@ -393,17 +464,26 @@ mod tests {
     #[test]
     fn sigma_is_causal_shuffling_future_outcomes_changes_nothing() {
         let base = assert_causal(&fitted(), 200);
-        assert!(base.windows(2).any(|w| w[0] != w[1]), "sigma reacts to past outcomes");
+        assert!(
+            base.windows(2).any(|w| w[0] != w[1]),
+            "sigma reacts to past outcomes"
+        );
     }
 
     /// A joint head prepared on the test stream, with non-zero window weights (as
     /// joint training would leave them).
     fn joint_head() -> SpciEstimator {
-        let mut e = SpciEstimator::new(Params { window: 5, joint: true, ..Params::default() });
+        let mut e = SpciEstimator::new(Params {
+            window: 5,
+            joint: true,
+            ..Params::default()
+        });
         JointLoss::prepare(&mut e, &golden_data(50)).unwrap();
         let h = e.head.as_ref().unwrap();
         tch::no_grad(|| {
-            h.weights.shallow_clone().copy_(&Tensor::from_slice(&[0.5f64, 0.3, 0.2, 0.1, 0.05]));
+            h.weights
+                .shallow_clone()
+                .copy_(&Tensor::from_slice(&[0.5f64, 0.3, 0.2, 0.1, 0.05]));
         });
         e
     }
@@ -420,7 +500,11 @@ mod tests {
             let mut other = mags.clone();
             other[k] += 3.0;
             let s = Vec::<f64>::try_from(e.batch_sigma(h, &other)).unwrap();
-            assert_eq!(base[..=k], s[..=k], "sigma up to sample {k} saw its outcome");
+            assert_eq!(
+                base[..=k],
+                s[..=k],
+                "sigma up to sample {k} saw its outcome"
+            );
             if k + 1 < mags.len() {
                 assert!(s[k + 1] > base[k + 1], "the next sample sees sample {k}");
             }
@@ -435,17 +519,29 @@ mod tests {
         let data = golden_data(8);
         let batch = Batch::from_trajectories(&data, &(0..8).collect::<Vec<_>>(), Device::Cpu, true);
         let preds = Stay.predict(&data).unwrap();
-        let top = Tensor::from_slice(&preds.modes.iter().map(|&v| v as f32).collect::<Vec<_>>()).view([8, 6, 2]);
-        let fwd = Forward { modes: top.unsqueeze(1), logits: Tensor::zeros([8, 1], (Kind::Float, Device::Cpu)), encoding: None };
+        let top = Tensor::from_slice(&preds.modes.iter().map(|&v| v as f32).collect::<Vec<_>>())
+            .view([8, 6, 2]);
+        let fwd = Forward {
+            modes: top.unsqueeze(1),
+            logits: Tensor::zeros([8, 1], (Kind::Float, Device::Cpu)),
+            encoding: None,
+        };
         let len = |e: &SpciEstimator| e.head.as_ref().unwrap().window.borrow().len();
         let _ = e.loss(&batch, &top, &fwd).unwrap();
         assert_eq!(len(&e), 0, "a loss without gradient is not a training step");
         let top = top.set_requires_grad(true);
         let loss = e.loss(&batch, &top, &fwd).unwrap();
         assert!(loss.double_value(&[]).is_finite());
-        assert_eq!(len(&e), 5, "the window keeps the last `window` training magnitudes");
+        assert_eq!(
+            len(&e),
+            5,
+            "the window keeps the last `window` training magnitudes"
+        );
         loss.backward();
-        assert!(top.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "L2 reaches the base model");
+        assert!(
+            top.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0,
+            "L2 reaches the base model"
+        );
     }
 
     /// With `joint: true` the test stream is as causal as post hoc: `fit` takes the

@@ -6,8 +6,8 @@
 //! rings of growing size; a mode's probability is proportional to
 //! exp(−(a² + b²)/2) for its offsets (a, b) in units of the spreads, so mode 0 is the
 //! most probable.
-use cuqds_contract_torch::TorchModel;
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
+use cuqds_contract_torch::TorchModel;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -91,13 +91,22 @@ impl ConstantVelocity {
         }
     }
 
-    fn predict_one(&self, hist: &[f64], pred_len: usize, out_modes: &mut [f64], out_probs: &mut [f64]) {
+    fn predict_one(
+        &self,
+        hist: &[f64],
+        pred_len: usize,
+        out_modes: &mut [f64],
+        out_probs: &mut [f64],
+    ) {
         let l = hist.len() / D;
         let w = self.window.min(l.saturating_sub(1)).max(1);
         let last = [hist[(l - 1) * D], hist[(l - 1) * D + 1]];
         let (vx, vy) = if l >= 2 {
             let first = [hist[(l - 1 - w) * D], hist[(l - 1 - w) * D + 1]];
-            ((last[0] - first[0]) / w as f64, (last[1] - first[1]) / w as f64)
+            (
+                (last[0] - first[0]) / w as f64,
+                (last[1] - first[1]) / w as f64,
+            )
         } else {
             (0.0, 0.0)
         };
@@ -139,7 +148,6 @@ impl BaseModel for ConstantVelocity {
     }
 }
 impl TorchModel for ConstantVelocity {}
-
 
 #[cfg(test)]
 mod tests {

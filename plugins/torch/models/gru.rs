@@ -22,16 +22,17 @@
 //! velocities are corrections to constant velocity and the output layer starts at
 //! zero, so every mode starts at constant velocity plus its anchor. At the defaults
 //! (`hidden: 64`, K = 6) it has **32,018** parameters (independent of L and J).
-use cuqds_contract_torch::TorchModel;
 use super::nets::{self, Core, Norm, Prior};
-use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories};
+use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, RNN};
 use tch::{Kind, Tensor};
 
 pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary: "GRU encoder-decoder over the history, K decoded modes and a mode classifier (trained)",
+    summary:
+        "GRU encoder-decoder over the history, K decoded modes and a mode classifier (trained)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -134,18 +135,18 @@ impl TrainableModel for Gru {
         let gain = nets::velocity_gain(rel.size()[1]);
         let inp = Tensor::cat(&[(&v0 * gain).expand([b, j, 2], false), time], 2);
         let (out, _) = net.decoder.seq_init(&inp, &s0); // [B, J, h]
-        // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
-        // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
-        // add and its own backward): the bench against PyTorch measured the
-        // difference on this, the largest linear layer of the model.
+                                                        // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
+                                                        // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
+                                                        // add and its own backward): the bench against PyTorch measured the
+                                                        // difference on this, the largest linear layer of the model.
         let corr = out
             .linear(&net.out.ws, net.out.bs.as_ref())
             .view([b, j, k, 2])
             .permute([0, 2, 1, 3]); // [B, K, J, 2]
-        // The corrections are integrated over J steps, so a unit of output moves the
-        // final point J times further than a position head's would; dividing by J
-        // gives Adam's absolute step the same reach as in the other models (without
-        // it training diverged after two epochs at lr 0.002).
+                                    // The corrections are integrated over J steps, so a unit of output moves the
+                                    // final point J times further than a position head's would; dividing by J
+                                    // gives Adam's absolute step the same reach as in the other models (without
+                                    // it training diverged after two epochs at lr 0.002).
         let vel = v0.unsqueeze(1) + corr / j as f64;
         let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist
             + net.prior.offsets(&net.norm)
@@ -171,4 +172,3 @@ impl TorchModel for Gru {
         Some(self)
     }
 }
-

@@ -32,10 +32,10 @@
 //! with L1 + `ridge · ΣW²` (and the estimator's joint loss); by default the model is
 //! frozen after the fit and only a joint estimator loss is trained. At the defaults
 //! (K = 6) and L = 20, J = 30 it has **15,006** parameters.
-use cuqds_contract_torch::TorchModel;
 use super::nets::{self, Core, Norm};
-use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
+use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -43,7 +43,8 @@ use tch::{Kind, Tensor};
 type Res<T> = PluginResult<T>;
 
 pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary: "ridge regression from the flattened history to K futures, with mode logits (closed form)",
+    summary:
+        "ridge regression from the flattened history to K futures, with mode logits (closed form)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -120,7 +121,12 @@ impl TrainableModel for Linear {
     }
     fn initialise(&mut self, train: &Trajectories) -> PluginResult<()> {
         let net = self.core.net()?;
-        let fit = closed_form(train, &net.norm, &self.p, derive_seed(self.core.seed(), "kmeans"))?;
+        let fit = closed_form(
+            train,
+            &net.norm,
+            &self.p,
+            derive_seed(self.core.seed(), "kmeans"),
+        )?;
         fit.store(net);
         Ok(())
     }
@@ -146,12 +152,12 @@ impl TrainableModel for Linear {
     }
     fn loss(&self, batch: &Batch, fwd: &Forward) -> PluginResult<Tensor> {
         let net = self.core.net()?;
-        let future = batch
-            .future
-            .as_ref()
-            .ok_or_else(|| cuqds_contract::PluginError::runtime("a training batch without futures"))?;
+        let future = batch.future.as_ref().ok_or_else(|| {
+            cuqds_contract::PluginError::runtime("a training batch without futures")
+        })?;
         let l1 = cuqds_contract_torch::train::multimodal_loss(fwd, future);
-        let penalty = net.modes.ws.square().sum(Kind::Float) + net.logits.ws.square().sum(Kind::Float);
+        let penalty =
+            net.modes.ws.square().sum(Kind::Float) + net.logits.ws.square().sum(Kind::Float);
         Ok(l1 + penalty * self.p.ridge)
     }
 }
@@ -169,7 +175,6 @@ impl TorchModel for Linear {
         Some(self)
     }
 }
-
 
 /// The closed-form solution, in the layout of [`Net`]'s two linear layers.
 struct Fit {
@@ -206,9 +211,15 @@ fn design(train: &Trajectories, norm: &Norm) -> (Tensor, Tensor) {
     for i in 0..n {
         let h = train.history_of(i);
         let last = [h[(l - 1) * D], h[(l - 1) * D + 1]];
-        x.extend(h.chunks(D).flat_map(|p| [(p[0] - last[0]) / hs, (p[1] - last[1]) / hs]));
+        x.extend(
+            h.chunks(D)
+                .flat_map(|p| [(p[0] - last[0]) / hs, (p[1] - last[1]) / hs]),
+        );
         let f = train.future_of(i);
-        y.extend(f.chunks(D).flat_map(|p| [(p[0] - last[0]) / fs, (p[1] - last[1]) / fs]));
+        y.extend(
+            f.chunks(D)
+                .flat_map(|p| [(p[0] - last[0]) / fs, (p[1] - last[1]) / fs]),
+        );
     }
     (
         Tensor::from_slice(&x).view([n as i64, (l * D) as i64]),
@@ -283,8 +294,11 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
                 // A mode without samples keeps its map (it may win samples back).
                 if !rows.is_empty() {
                     let rows = Tensor::from_slice(&rows);
-                    (slopes[m], icepts[m]) =
-                        ridge(&x.index_select(0, &rows), &y.index_select(0, &rows), p.ridge)?;
+                    (slopes[m], icepts[m]) = ridge(
+                        &x.index_select(0, &rows),
+                        &y.index_select(0, &rows),
+                        p.ridge,
+                    )?;
                 }
             }
             let next = winners(&x, &y, &slopes, &icepts)?;
@@ -296,10 +310,18 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
         }
     }
     let (logits_w, logits_b) = lda(&x, &assign, p.modes, p.ridge)?;
-    let modes_w = Tensor::cat(&slopes.iter().map(|s| s.transpose(0, 1)).collect::<Vec<_>>(), 0);
+    let modes_w = Tensor::cat(
+        &slopes.iter().map(|s| s.transpose(0, 1)).collect::<Vec<_>>(),
+        0,
+    );
     let modes_b = Tensor::cat(&icepts, 0);
     debug_assert_eq!(modes_w.size(), [k * dy, dx]);
-    Ok(Fit { modes_w, modes_b, logits_w, logits_b })
+    Ok(Fit {
+        modes_w,
+        modes_b,
+        logits_w,
+        logits_b,
+    })
 }
 
 /// Per sample, the mode with the smallest final displacement error (first on ties).
@@ -310,8 +332,11 @@ fn winners(x: &Tensor, y: &Tensor, slopes: &[Tensor], icepts: &[Tensor]) -> Res<
         .iter()
         .zip(icepts)
         .map(|(s, b)| {
-            let pred = x.matmul(&s.narrow(1, dy - D as i64, D as i64)) + b.narrow(0, dy - D as i64, D as i64);
-            (pred - &end).square().sum_dim_intlist(1, false, Kind::Double)
+            let pred = x.matmul(&s.narrow(1, dy - D as i64, D as i64))
+                + b.narrow(0, dy - D as i64, D as i64);
+            (pred - &end)
+                .square()
+                .sum_dim_intlist(1, false, Kind::Double)
         })
         .collect();
     Vec::<i64>::try_from(Tensor::stack(&fde, 1).argmin(1, false)).map_err(tch_err)
@@ -331,7 +356,8 @@ fn lda(x: &Tensor, assign: &[i64], k: usize, lambda: f64) -> Res<(Tensor, Tensor
         let mask = a.eq(m as i64);
         let cnt = mask.sum(Kind::Int64).int64_value(&[]);
         let mu = if cnt > 0 {
-            (x * mask.to_kind(Kind::Double).unsqueeze(1)).sum_dim_intlist(0, false, Kind::Double) / cnt as f64
+            (x * mask.to_kind(Kind::Double).unsqueeze(1)).sum_dim_intlist(0, false, Kind::Double)
+                / cnt as f64
         } else {
             mean.shallow_clone()
         };

@@ -16,23 +16,27 @@
 //! Trained by the harness' trainer with the winner-takes-all loss L1 (SPEC §3). At the
 //! defaults (`hidden: [128, 128]`, K = 6) and L = 20, J = 30 it has **68,974**
 //! parameters (5,248 + 16,512 + 46,440 + 774).
-use cuqds_contract_torch::TorchModel;
 use super::nets::{self, Core, Heads, Norm, Prior};
+use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
 use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
-use cuqds_contract::{
-    defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D,
-};
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 
 pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary: "MLP encoder of the flattened history, K regression heads and a mode classifier (trained)",
+    summary:
+        "MLP encoder of the flattened history, K regression heads and a mode classifier (trained)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
         let mut c = ctx.checker();
         c.at_least("modes", p.modes, 1);
-        c.require("hidden", !p.hidden.is_empty(), "a non-empty list of layer widths", format!("{:?}", p.hidden));
+        c.require(
+            "hidden",
+            !p.hidden.is_empty(),
+            "a non-empty list of layer widths",
+            format!("{:?}", p.hidden),
+        );
         for (i, &w) in p.hidden.iter().enumerate() {
             c.at_least(&format!("hidden[{i}]"), w, 1);
         }
@@ -52,7 +56,10 @@ pub struct Params {
 
 impl Default for Params {
     fn default() -> Self {
-        Self { modes: 6, hidden: vec![128, 128] }
+        Self {
+            modes: 6,
+            hidden: vec![128, 128],
+        }
     }
 }
 
@@ -102,9 +109,15 @@ impl TrainableModel for Mlp {
         nets::check_pred_len(batch, net.heads.j, "mlp")?;
         let (rel, _) = net.norm.input(batch);
         let b = rel.size()[0];
-        let enc = net.encoder.forward(&rel.view([b, (net.obs_len * D) as i64]));
+        let enc = net
+            .encoder
+            .forward(&rel.view([b, (net.obs_len * D) as i64]));
         let (modes, logits) = net.heads.apply(&enc);
-        Ok(Forward { modes: net.prior.apply(&modes, batch, &net.norm), logits, encoding: Some(enc) })
+        Ok(Forward {
+            modes: net.prior.apply(&modes, batch, &net.norm),
+            logits,
+            encoding: Some(enc),
+        })
     }
 }
 
@@ -121,4 +134,3 @@ impl TorchModel for Mlp {
         Some(self)
     }
 }
-

@@ -18,16 +18,17 @@
 //! validation or test id (extra ids are an error too). Wrong list lengths, NaN or
 //! infinite values, negative probabilities and duplicate ids are errors naming the
 //! row and the column. The file is read when the config is checked.
-use cuqds_contract_torch::TorchModel;
 use cuqds_contract::{
-    defaults, BaseModel, PluginError, PluginResult, Plugin, Predictions, Problems, Trajectories, D,
+    defaults, BaseModel, Plugin, PluginError, PluginResult, Predictions, Problems, Trajectories, D,
 };
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary: "precomputed predictions (modes, probs, optional sigma) per sample id from a Parquet file",
+    summary:
+        "precomputed predictions (modes, probs, optional sigma) per sample id from a Parquet file",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -39,7 +40,10 @@ pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
         }
         let path = ctx.resolve(&p.path);
         let table = Table::read(&path).map_err(|e| {
-            Problems::one(cuqds_contract::params::join(&ctx.path, "path"), e.to_string())
+            Problems::one(
+                cuqds_contract::params::join(&ctx.path, "path"),
+                e.to_string(),
+            )
         })?;
         Ok(Box::new(FromFile {
             path,
@@ -81,13 +85,24 @@ fn list_column(
     use arrow::array::{Array, Float64Array, ListArray};
     let Some(col) = batch.column_by_name(name) else {
         return if required {
-            Err(bad(path, None, format!("no column `{name}` (see the `predictions` schema)")))
+            Err(bad(
+                path,
+                None,
+                format!("no column `{name}` (see the `predictions` schema)"),
+            ))
         } else {
             Ok(None)
         };
     };
     let list = col.as_any().downcast_ref::<ListArray>().ok_or_else(|| {
-        bad(path, None, format!("column `{name}` is {}, expected list<float64>", col.data_type()))
+        bad(
+            path,
+            None,
+            format!(
+                "column `{name}` is {}, expected list<float64>",
+                col.data_type()
+            ),
+        )
     })?;
     let mut out = Vec::with_capacity(list.len());
     for i in 0..list.len() {
@@ -96,7 +111,11 @@ fn list_column(
         }
         let v = list.value(i);
         let f = v.as_any().downcast_ref::<Float64Array>().ok_or_else(|| {
-            bad(path, None, format!("column `{name}` holds {}, expected float64", v.data_type()))
+            bad(
+                path,
+                None,
+                format!("column `{name}` holds {}, expected float64", v.data_type()),
+            )
         })?;
         if f.null_count() > 0 {
             return Err(bad(path, Some(i), format!("`{name}` has a null entry")));
@@ -130,9 +149,13 @@ impl Table {
             (Vec::new(), Vec::new(), Vec::new(), None);
         for batch in reader {
             let batch = batch.map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
-            let col = batch
-                .column_by_name("sample_id")
-                .ok_or_else(|| bad(path, None, "no column `sample_id` (see the `predictions` schema)"))?;
+            let col = batch.column_by_name("sample_id").ok_or_else(|| {
+                bad(
+                    path,
+                    None,
+                    "no column `sample_id` (see the `predictions` schema)",
+                )
+            })?;
             if col.null_count() > 0 {
                 return Err(bad(path, None, "`sample_id` has nulls"));
             }
@@ -149,7 +172,10 @@ impl Table {
                 return Err(bad(
                     path,
                     None,
-                    format!("column `sample_id` is {}, expected uint64 or int64", col.data_type()),
+                    format!(
+                        "column `sample_id` is {}, expected uint64 or int64",
+                        col.data_type()
+                    ),
                 ));
             }
             probs.extend(list_column(path, &batch, "probs", true)?.unwrap_or_default());
@@ -163,29 +189,48 @@ impl Table {
         }
         let k = probs[0].len();
         if k == 0 {
-            return Err(bad(path, Some(0), "`probs` is empty: at least one mode is needed"));
+            return Err(bad(
+                path,
+                Some(0),
+                "`probs` is empty: at least one mode is needed",
+            ));
         }
         let mut index = HashMap::with_capacity(ids.len());
         for (r, &id) in ids.iter().enumerate() {
             if let Some(first) = index.insert(id, r) {
-                return Err(bad(path, Some(r), format!("duplicate sample_id {id} (first in row {first})")));
+                return Err(bad(
+                    path,
+                    Some(r),
+                    format!("duplicate sample_id {id} (first in row {first})"),
+                ));
             }
             if probs[r].len() != k {
                 return Err(bad(
                     path,
                     Some(r),
-                    format!("`probs` has {} entries, expected K = {k} (the first row's)", probs[r].len()),
+                    format!(
+                        "`probs` has {} entries, expected K = {k} (the first row's)",
+                        probs[r].len()
+                    ),
                 ));
             }
             if let Some(v) = probs[r].iter().find(|v| !v.is_finite() || **v < 0.0) {
-                return Err(bad(path, Some(r), format!("`probs` holds {v} (must be finite and >= 0)")));
+                return Err(bad(
+                    path,
+                    Some(r),
+                    format!("`probs` holds {v} (must be finite and >= 0)"),
+                ));
             }
             if modes[r].iter().any(|v| !v.is_finite()) {
                 return Err(bad(path, Some(r), "`modes` holds NaN or an infinite value"));
             }
             if let Some(s) = sigma.as_ref().map(|s| &s[r]) {
                 if let Some(v) = s.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
-                    return Err(bad(path, Some(r), format!("`sigma` holds {v} (must be finite and > 0)")));
+                    return Err(bad(
+                        path,
+                        Some(r),
+                        format!("`sigma` holds {v} (must be finite and > 0)"),
+                    ));
                 }
             }
         }
@@ -209,7 +254,11 @@ pub struct FromFile {
 
 fn some_ids(ids: &[u64]) -> String {
     let shown: Vec<String> = ids.iter().take(5).map(u64::to_string).collect();
-    let more = if ids.len() > 5 { format!(", … ({} in all)", ids.len()) } else { String::new() };
+    let more = if ids.len() > 5 {
+        format!(", … ({} in all)", ids.len())
+    } else {
+        String::new()
+    };
     format!("{}{more}", shown.join(", "))
 }
 
@@ -226,11 +275,21 @@ impl BaseModel for FromFile {
     fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
         let t = &self.table;
         let (k, j) = (t.k, data.pred_len);
-        let missing: Vec<u64> = data.ids.iter().copied().filter(|id| !t.index.contains_key(id)).collect();
+        let missing: Vec<u64> = data
+            .ids
+            .iter()
+            .copied()
+            .filter(|id| !t.index.contains_key(id))
+            .collect();
         if !missing.is_empty() {
-            return Err(bad(&self.path, None, format!("no predictions for sample id(s) {}", some_ids(&missing))));
+            return Err(bad(
+                &self.path,
+                None,
+                format!("no predictions for sample id(s) {}", some_ids(&missing)),
+            ));
         }
-        let is_val = !self.val_ids.is_empty() && data.ids.iter().all(|id| self.val_ids.contains(id));
+        let is_val =
+            !self.val_ids.is_empty() && data.ids.iter().all(|id| self.val_ids.contains(id));
         if !is_val {
             let here: HashSet<u64> = data.ids.iter().copied().collect();
             let extra: Vec<u64> = t
@@ -274,7 +333,10 @@ impl BaseModel for FromFile {
                     return Err(bad(
                         &self.path,
                         Some(r),
-                        format!("`sigma` of sample_id {id} has {} entries, expected 1 or J = {j}", s.len()),
+                        format!(
+                            "`sigma` of sample_id {id} has {} entries, expected 1 or J = {j}",
+                            s.len()
+                        ),
                     ));
                 }
             }
@@ -285,4 +347,3 @@ impl BaseModel for FromFile {
     }
 }
 impl TorchModel for FromFile {}
-

@@ -31,11 +31,11 @@
 //! libtorch's `AOTIModelPackageLoader` is C++; `torch_export_shim.cpp` (built by
 //! `plugins/build.rs`) wraps it in a C interface that returns C++ exceptions as
 //! error strings.
-use cuqds_contract_torch::TorchModel;
-use cuqds_contract_torch::train::{Batch, Forward, TrainableModel};
 use cuqds_contract::{
     defaults, BaseModel, Plugin, PluginError, PluginResult, Predictions, Problems, Trajectories,
 };
+use cuqds_contract_torch::train::{Batch, Forward, TrainableModel};
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::ffi::{c_char, c_int, CStr, CString};
@@ -260,7 +260,8 @@ impl Metadata {
         let cpath = c_path(path).map_err(fail)?;
         let mut err = std::ptr::null_mut();
         // SAFETY: valid C strings; the result and the error are owned C strings.
-        let raw = unsafe { ffi::cuqds_aoti_metadata(cpath.as_ptr(), MODEL_NAME.as_ptr(), &mut err) };
+        let raw =
+            unsafe { ffi::cuqds_aoti_metadata(cpath.as_ptr(), MODEL_NAME.as_ptr(), &mut err) };
         if raw.is_null() {
             return Err(fail(take_string(err)));
         }
@@ -343,7 +344,8 @@ impl Package {
         };
         let mut err = std::ptr::null_mut();
         // SAFETY: valid C strings; on failure the shim returns NULL and an error.
-        let h = unsafe { ffi::cuqds_aoti_load(cpath.as_ptr(), MODEL_NAME.as_ptr(), index, &mut err) };
+        let h =
+            unsafe { ffi::cuqds_aoti_load(cpath.as_ptr(), MODEL_NAME.as_ptr(), index, &mut err) };
         match std::ptr::NonNull::new(h) {
             Some(handle) => Ok(Self { handle, device }),
             None => Err(fail(take_string(err))),
@@ -442,7 +444,10 @@ impl TorchExport {
         // (the last chunk of a split, say) runs as two copies of it.
         let single = batch.history.size()[0] == 1;
         if single {
-            args = args.into_iter().map(|t| Tensor::cat(&[&t, &t], 0)).collect();
+            args = args
+                .into_iter()
+                .map(|t| Tensor::cat(&[&t, &t], 0))
+                .collect();
         }
         let shapes: Vec<String> = args.iter().map(|t| format!("{:?}", t.size())).collect();
         let out = package.run(&args).map_err(|message| {
@@ -469,7 +474,10 @@ impl TorchExport {
             ))
         })?;
         for (name, t) in [("modes", &modes), ("logits", &logits)] {
-            if !matches!(t.kind(), Kind::Float | Kind::Double | Kind::Half | Kind::BFloat16) {
+            if !matches!(
+                t.kind(),
+                Kind::Float | Kind::Double | Kind::Half | Kind::BFloat16
+            ) {
                 return Err(PluginError::runtime(format!(
                     "torch_export model: {name} has dtype {:?}, expected float32",
                     t.kind()
@@ -498,9 +506,14 @@ impl TorchExport {
         }
         let dev = self.vs.device();
         let k = self.p.modes;
-        cuqds_contract_torch::train::check_dummy_batch("torch_export model", obs_len, pred_len, k, dev, |b| {
-            self.call(b)
-        })
+        cuqds_contract_torch::train::check_dummy_batch(
+            "torch_export model",
+            obs_len,
+            pred_len,
+            k,
+            dev,
+            |b| self.call(b),
+        )
     }
 }
 
@@ -574,10 +587,7 @@ mod tests {
 
     fn build(yaml: &str) -> Result<Box<dyn TorchModel>, Problems> {
         let spec: PluginSpec = serde_yaml::from_str(yaml).unwrap();
-        crate::MODELS.build(
-            &spec,
-            &BuildCtx::standalone("model"),
-        )
+        crate::MODELS.build(&spec, &BuildCtx::standalone("model"))
     }
 
     #[test]
@@ -597,11 +607,19 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let bad = tmp.path().join("bad.pt2");
         std::fs::write(&bad, b"not a package").unwrap();
-        let e = build(&format!("{{name: torch_export, params: {{path: {}}}}}", bad.display()))
-            .err()
-            .unwrap();
+        let e = build(&format!(
+            "{{name: torch_export, params: {{path: {}}}}}",
+            bad.display()
+        ))
+        .err()
+        .unwrap();
         assert_eq!(e.0[0].path, "model.params.path");
-        assert!(e.0[0].message.starts_with("cannot read the AOTInductor package"), "{e}");
+        assert!(
+            e.0[0]
+                .message
+                .starts_with("cannot read the AOTInductor package"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -612,7 +630,11 @@ mod tests {
         let paths: Vec<&str> = e.0.iter().map(|p| p.path.as_str()).collect();
         assert_eq!(
             paths,
-            ["model.params.batch_size", "model.params.path", "model.params.trainable"]
+            [
+                "model.params.batch_size",
+                "model.params.path",
+                "model.params.trainable"
+            ]
         );
         assert!(e.0[2].message.contains("torchscript"), "{e}");
     }

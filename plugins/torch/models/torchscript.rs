@@ -22,24 +22,30 @@
 //! expected and the actual shapes. Frozen by default: the trainer then only trains an
 //! estimator's joint loss (if any). `trainable: true` fine-tunes every parameter of
 //! the module with the joint loss L (checkpoints save them like any model's).
-use cuqds_contract_torch::torch_error;
-use cuqds_contract_torch::TorchModel;
-use cuqds_contract_torch::train::{Batch, Forward, TrainableModel};
 use cuqds_contract::{
-    defaults, BaseModel, PluginError, PluginResult, Plugin, Predictions, Problems, Trajectories,
+    defaults, BaseModel, Plugin, PluginError, PluginResult, Predictions, Problems, Trajectories,
 };
+use cuqds_contract_torch::torch_error;
+use cuqds_contract_torch::train::{Batch, Forward, TrainableModel};
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use tch::{nn, CModule, Device, IValue, Kind, Tensor, TrainableCModule};
 
 pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary: "a TorchScript model exported from PyTorch (frozen, or fine-tuned with trainable: true)",
+    summary:
+        "a TorchScript model exported from PyTorch (frozen, or fine-tuned with trainable: true)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
         let mut c = ctx.checker();
         c.at_least("modes", p.modes, 1);
-        c.require("path", !p.path.is_empty(), "the path of a TorchScript file", "an empty path");
+        c.require(
+            "path",
+            !p.path.is_empty(),
+            "the path of a TorchScript file",
+            "an empty path",
+        );
         c.finish()?;
         let path = ctx.resolve(&p.path);
         let loaded = Loaded::load(&path, Device::Cpu, p.trainable).map_err(|e| {
@@ -87,7 +93,11 @@ struct Loaded {
 }
 
 impl Loaded {
-    fn load(path: &std::path::Path, device: Device, trainable: bool) -> Result<Self, tch::TchError> {
+    fn load(
+        path: &std::path::Path,
+        device: Device,
+        trainable: bool,
+    ) -> Result<Self, tch::TchError> {
         // Fail early with libtorch's message if the file is not TorchScript at all.
         drop(CModule::load_on_device(path, device)?);
         let mut vs = nn::VarStore::new(device);
@@ -153,9 +163,14 @@ impl TorchScript {
     fn check_shapes(&self, obs_len: usize, pred_len: usize) -> PluginResult<()> {
         let dev = self.loaded.vs.device();
         let k = self.p.modes;
-        cuqds_contract_torch::train::check_dummy_batch("TorchScript model", obs_len, pred_len, k, dev, |b| {
-            self.call(b)
-        })
+        cuqds_contract_torch::train::check_dummy_batch(
+            "TorchScript model",
+            obs_len,
+            pred_len,
+            k,
+            dev,
+            |b| self.call(b),
+        )
     }
 }
 
@@ -178,7 +193,8 @@ impl TrainableModel for TorchScript {
     fn to_device(&mut self, device: Device) -> PluginResult<()> {
         if self.loaded.vs.device() != device {
             // Reload on the device: the module's own tensors move with it.
-            self.loaded = Loaded::load(&self.path, device, self.p.trainable).map_err(torch_error)?;
+            self.loaded =
+                Loaded::load(&self.path, device, self.p.trainable).map_err(torch_error)?;
             self.checked = None;
         }
         Ok(())
@@ -216,4 +232,3 @@ impl TorchModel for TorchScript {
         Some(self)
     }
 }
-

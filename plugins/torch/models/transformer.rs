@@ -22,16 +22,17 @@
 //! No dropout (training stays a deterministic function of the seed). At the defaults
 //! (`dim: 32`, `heads: 2`, `layers: 1`, K = 6) and L = 20, J = 30 it has **47,566**
 //! parameters (the neighbour branch included, used or not).
-use cuqds_contract_torch::TorchModel;
 use super::nets::{self, Core, Heads, Norm, Prior};
-use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
 use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
+use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
+use cuqds_contract_torch::TorchModel;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary: "temporal self-attention over the history + agent-to-neighbour attention, K modes (trained)",
+    summary:
+        "temporal self-attention over the history + agent-to-neighbour attention, K modes (trained)",
     defaults: defaults::<Params>,
     build: |raw, ctx| {
         let p: Params = ctx.params(raw)?;
@@ -47,7 +48,10 @@ pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
             p.dim,
         );
         c.finish()?;
-        Ok(Box::new(Transformer::new(p, derive_seed(ctx.seed, "model"))))
+        Ok(Box::new(Transformer::new(
+            p,
+            derive_seed(ctx.seed, "model"),
+        )))
     },
 };
 
@@ -170,7 +174,14 @@ impl TrainableModel for Transformer {
                     norm: Norm::new(&root / "norm"),
                     prior: Prior::new(&root / "anchors", p.modes, train.pred_len),
                     embed: nn::linear(&root / "embed", 4, d, Default::default()),
-                    pos: root.var("pos", &[l as i64, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+                    pos: root.var(
+                        "pos",
+                        &[l as i64, d],
+                        nn::Init::Randn {
+                            mean: 0.0,
+                            stdev: 0.02,
+                        },
+                    ),
                     layers: (0..p.layers)
                         .map(|i| {
                             let lp = &root / format!("layer{i}");
@@ -185,7 +196,14 @@ impl TrainableModel for Transformer {
                         .collect(),
                     readout: nn::linear(&root / "readout", l as i64 * d, d, Default::default()),
                     nb_embed: nn::linear(&root / "nb_embed", (l * D) as i64, d, Default::default()),
-                    null: root.var("nb_null", &[1, 1, d], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+                    null: root.var(
+                        "nb_null",
+                        &[1, 1, d],
+                        nn::Init::Randn {
+                            mean: 0.0,
+                            stdev: 0.02,
+                        },
+                    ),
                     nb_att: Attention::new(&root / "nb_att", d, h),
                     nb_ln: ln(&root / "nb_ln"),
                     heads: Heads::new(&root / "heads", d, p.modes, train.pred_len),
@@ -224,7 +242,10 @@ impl TrainableModel for Transformer {
                     .forward(&rel_nb.view([b, mm, (net.obs_len * D) as i64]))
                     .relu();
                 let keep = Tensor::ones([b, 1], (Kind::Bool, rel.device()));
-                (Tensor::cat(&[null, tok], 1), Some(Tensor::cat(&[keep, m.shallow_clone()], 1)))
+                (
+                    Tensor::cat(&[null, tok], 1),
+                    Some(Tensor::cat(&[keep, m.shallow_clone()], 1)),
+                )
             }
             _ => (null, None),
         };
@@ -254,4 +275,3 @@ impl TorchModel for Transformer {
         Some(self)
     }
 }
-
