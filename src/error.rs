@@ -4,9 +4,12 @@
 //! are `transparent`, so a message is never repeated by the error chain) and exits
 //! with [`Error::exit_code`]: 2 for the user's input (configuration, data files,
 //! options), 1 for failures at run time, 128 + n for a run stopped by signal n.
-use crate::config::ConfigError;
-use crate::output::OutputError;
+//!
+//! This is the bottom layer of the harness (with `metrics` and `progress`): it imports
+//! nothing from the crate, so every layer above can return these types.
 use cuqds_contract::{PluginError, Problems};
+use std::fmt;
+use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -54,3 +57,41 @@ impl Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// A file that could not be read or has problems.
+#[derive(Debug)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub problems: Problems,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let n = self.problems.0.len();
+        write!(
+            f,
+            "{}: {n} problem{}",
+            self.file.display(),
+            if n == 1 { "" } else { "s" }
+        )?;
+        for p in &self.problems.0 {
+            write!(f, "\n  - {p}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// A run-directory file that could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("cannot write {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot write {path}: {message}")]
+    Format { path: PathBuf, message: String },
+}

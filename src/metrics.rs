@@ -22,6 +22,7 @@
 //!   `recovery_steps` is the mean over the counted change points (`None` if none).
 use cuqds_contract::{is_miss, Predictions, Sigmas, Trajectories, D};
 
+pub mod region;
 pub mod uq;
 
 /// Metric names: the keys of `summary.*` and `result.json`, the columns of the tables.
@@ -54,6 +55,15 @@ pub mod names {
     pub const INTERVAL_SCORE_SKILL: &str = "interval_score_skill";
     /// Calibrator wall time per test step: in `timings.json` and the league table only.
     pub const NS_PER_STEP: &str = "ns_per_step";
+    /// Region size and per-horizon coverage ([`super::region`]).
+    pub const AREA_MEAN: &str = "area_mean";
+    pub const AREA_MEDIAN: &str = "area_median";
+    pub const AREA_FINAL: &str = "area_final";
+    pub const LOG_AREA: &str = "log_area";
+    pub const HORIZON_GAP: &str = "horizon_gap";
+    pub const HORIZON_CR_MIN: &str = "horizon_cr_min";
+    pub const RETENTION_AUC: &str = "retention_auc";
+    pub const RETENTION_AUC_NORM: &str = "retention_auc_norm";
 
     pub fn min_ade(k: usize) -> String {
         format!("min_ade_{k}")
@@ -122,6 +132,70 @@ pub mod names {
     ];
 }
 use names as n;
+
+/// Which way a metric is better — the one table that `cuqds check --fail-on worse`
+/// (and any ranking) reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Direction {
+    Lower,
+    Higher,
+    /// Neither: the metric has a target (e.g. coverage at 1 − alpha, whose distance is
+    /// `coverage_gap`), so any change beyond tolerance counts as worse.
+    Target,
+}
+
+/// The direction of a metric by name (`None` for a name that is not a metric).
+pub fn direction(metric: &str) -> Option<Direction> {
+    use names::*;
+    let lower = [
+        COVERAGE_GAP,
+        LCE_20,
+        LCE_100,
+        LONGEST_MISS_RUN,
+        RECOVERY_STEPS,
+        NLL,
+        NLL_RAW,
+        HALF_WIDTH_MEAN,
+        HALF_WIDTH_MEDIAN,
+        HALF_WIDTH_P90,
+        INFINITE_SHARE,
+        SSC_GAP_SIGMA,
+        SSC_GAP_SPEED,
+        INTERVAL_SCORE,
+        AREA_MEAN,
+        AREA_MEDIAN,
+        AREA_FINAL,
+        LOG_AREA,
+        HORIZON_GAP,
+        RETENTION_AUC,
+        NS_PER_STEP,
+    ];
+    let higher = [SIGMA_RANK_CORR, RETENTION_AUC_NORM, INTERVAL_SCORE_SKILL];
+    let target = [
+        CR,
+        CR_QUARTERS[0],
+        CR_QUARTERS[1],
+        CR_QUARTERS[2],
+        CR_QUARTERS[3],
+        HORIZON_CR_MIN,
+    ];
+    let per_k = ["min_ade_", "min_fde_", "mr_", "brier_min_fde_"];
+    if lower.contains(&metric) {
+        Some(Direction::Lower)
+    } else if higher.contains(&metric) {
+        Some(Direction::Higher)
+    } else if target.contains(&metric) {
+        Some(Direction::Target)
+    } else if per_k.iter().any(|p| {
+        metric
+            .strip_prefix(p)
+            .is_some_and(|k| !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit()))
+    }) {
+        Some(Direction::Lower)
+    } else {
+        None
+    }
+}
 
 /// Ordered metric names and values; `None` = not applicable (e.g. no estimator).
 #[derive(Debug, Clone, Default, PartialEq)]

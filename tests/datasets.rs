@@ -371,3 +371,176 @@ fn oracle_estimator_refuses_recorded_data_naming_the_dataset() {
         "{err}"
     );
 }
+
+// ---------------------------------------------------------------------------------------
+// The dataset family suite: every dataset in the `DATASETS` registry, with no hand list.
+// A dataset is exercised on the parameters of the first config in `configs/` (by file
+// name) that uses it, resolved against that config's folder as a run would — so a new
+// dataset is covered by its file, its registry line and the example config that shows
+// users how to point it at data. A registered dataset that no config uses fails here.
+
+/// The `dataset:` spec of the first shipped config that names `name`, with the folder
+/// its relative paths resolve against.
+fn example_spec(name: &str) -> Option<(PluginSpec, PathBuf)> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "yaml"))
+        .collect();
+    files.sort();
+    files.into_iter().find_map(|f| {
+        let v: serde_yaml::Value = serde_yaml::from_str(&std::fs::read_to_string(&f).ok()?).ok()?;
+        let spec: PluginSpec = serde_yaml::from_value(v.get("dataset")?.clone()).ok()?;
+        (spec.name == name).then(|| (spec, dir.clone()))
+    })
+}
+
+/// Every sample as one key: its scene, its time, and its observed history and future
+/// bit for bit. (Content alone is not enough: in the agent frame a standing pedestrian
+/// is all zeros, in every scene.)
+fn sample_keys(t: &Trajectories) -> Vec<(String, u64, Vec<u64>)> {
+    (0..t.len())
+        .map(|i| {
+            let bits = t.history_of(i).iter().chain(t.future_of(i));
+            let bits = bits.map(|v| v.to_bits()).collect();
+            (t.scene_name(i).to_string(), t.timestamp[i].to_bits(), bits)
+        })
+        .collect()
+}
+
+/// The family's contract on one dataset; the failures found (empty: it passes).
+fn dataset_suite(name: &str, ds: &dyn Dataset) -> Vec<String> {
+    let mut fails = Vec::new();
+    let s = match ds.load() {
+        Ok(s) => s,
+        Err(e) => return vec![format!("{name}: load failed: {e}")],
+    };
+    let splits = [("train", &s.train), ("val", &s.val), ("test", &s.test)];
+    for (split, t) in splits {
+        if let Err(e) = t.validate() {
+            fails.push(format!("{name}/{split}: invalid: {e}"));
+        }
+        if t.is_empty() {
+            fails.push(format!("{name}/{split}: empty"));
+        }
+        if !t.timestamp.windows(2).all(|w| w[0] <= w[1]) {
+            fails.push(format!("{name}/{split}: not in stream (timestamp) order"));
+        }
+    }
+    // Disjoint splits: no sample is in two of them (that would leak the test stream
+    // into training or calibration).
+    let mut seen: HashMap<(String, u64, Vec<u64>), &str> = HashMap::new();
+    for (split, t) in splits {
+        for k in sample_keys(t) {
+            if let Some(other) = seen.insert(k, split) {
+                if other != split {
+                    fails.push(format!("{name}: a sample is in both {other} and {split}"));
+                    break;
+                }
+            }
+        }
+    }
+    // The same specification loads the same splits.
+    match ds.load() {
+        Ok(again)
+            if again.train.history == s.train.history && again.test.future == s.test.future => {}
+        Ok(_) => fails.push(format!("{name}: a second load gives other samples")),
+        Err(e) => fails.push(format!("{name}: a second load failed: {e}")),
+    }
+    fails
+}
+
+/// A dataset with a `root` parameter pointed at a folder that does not exist fails
+/// to build or to load, with an error that names the folder.
+fn missing_root_fails(name: &str, spec: &PluginSpec) -> Option<String> {
+    let mut params = spec.params.clone();
+    let map = params.as_mapping_mut()?;
+    map.get(serde_yaml::Value::from("root"))?;
+    let missing = std::env::temp_dir().join("cuqds-no-such-data-root");
+    map.insert("root".into(), missing.display().to_string().into());
+    let spec = PluginSpec {
+        name: name.into(),
+        params,
+    };
+    let ctx = BuildCtx::standalone("dataset");
+    let err = match DATASETS.build(&spec, &ctx) {
+        Err(e) => e.to_string(),
+        Ok(ds) => match ds.load() {
+            Err(e) => e.to_string(),
+            Ok(_) => return Some(format!("{name}: a missing root loaded without an error")),
+        },
+    };
+    (!err.contains("cuqds-no-such-data-root"))
+        .then(|| format!("{name}: the missing-root error does not name the folder: {err}"))
+}
+
+#[test]
+fn every_registered_dataset_passes_the_family_suite() {
+    let mut fails = Vec::new();
+    for name in DATASETS.names() {
+        let Some((spec, base)) = example_spec(name) else {
+            fails.push(format!(
+                "{name}: no config in configs/ uses it (add an example)"
+            ));
+            continue;
+        };
+        // Data the example points at must be there in CI; elsewhere a missing folder
+        // skips that dataset with a printed reason.
+        let root = spec.params.get("root").and_then(|r| r.as_str());
+        if let Some(path) = root.map(|r| base.join(r)).filter(|p| !p.exists()) {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI is set but {name}'s example data {} is missing",
+                path.display()
+            );
+            eprintln!("SKIPPED {name}: {} is missing", path.display());
+            continue;
+        }
+        let ctx = BuildCtx {
+            base_dir: &base,
+            ..BuildCtx::standalone("dataset")
+        };
+        match DATASETS.build(&spec, &ctx) {
+            Ok(ds) => fails.extend(dataset_suite(name, ds.as_ref())),
+            Err(e) => fails.push(format!("{name}: its example does not build: {e}")),
+        }
+        fails.extend(missing_root_fails(name, &spec));
+    }
+    assert!(fails.is_empty(), "dataset suite:\n{}", fails.join("\n"));
+}
+
+/// The suite can fail: a dataset whose test stream is out of order and repeats a
+/// training sample is caught twice.
+#[test]
+fn the_dataset_suite_catches_a_broken_dataset() {
+    struct Broken;
+    impl Dataset for Broken {
+        fn load(&self) -> cuqds::contract::PluginResult<Splits> {
+            let ctx = BuildCtx::standalone("dataset");
+            let spec = PluginSpec {
+                name: "synthetic".into(),
+                params: serde_yaml::from_str("{train: 300, val: 100, test: 100}").unwrap(),
+            };
+            let good = DATASETS.build(&spec, &ctx).unwrap().load()?;
+            let mut s = good;
+            let idx: Vec<usize> = (0..s.test.len()).rev().collect();
+            s.test = s.test.select(&idx);
+            // Leak: the validation stream is a training sample.
+            s.val = s.train.select(&[0]);
+            Ok(s)
+        }
+        fn describe(&self) -> String {
+            "broken".into()
+        }
+    }
+    let fails = dataset_suite("broken", &Broken);
+    assert!(
+        fails.iter().any(|f| f.contains("test: not in stream")),
+        "{fails:?}"
+    );
+    assert!(
+        fails.iter().any(|f| f.contains("both train and val")),
+        "{fails:?}"
+    );
+}

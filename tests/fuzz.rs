@@ -6,7 +6,7 @@
 //! Parsers (one test each): the YAML experiment config (`cuqds::config::parse`), the
 //! Argoverse 1 CSV, ETH/UCY text and Argoverse 2 Parquet dataset plugins (built through
 //! `cuqds::plugins::DATASETS` on a temporary directory), `calibrate` CSV and Parquet
-//! (`cuqds::calibrate::read_scores` and the stream split), `evaluate` CSV and Parquet
+//! (`cuqds::verbs::calibrate::read_scores` and the stream split), `evaluate` CSV and Parquet
 //! (`truth_from_file`, and `evaluate` on mutated predictions), the `predictions` model's
 //! Parquet file, and a run directory's records (`config.yaml` and `result.json` through
 //! `cuqds::output::load_run`, as `tables`, `plot`, `merge` and `--resume` read them).
@@ -440,7 +440,7 @@ fn fuzz_scores(name: &'static str, ext: &'static str, seed: Vec<u8>) {
         no_panic(move || {
             let tmp = write_tree(&[(format!("s.{ext}"), bytes)]);
             let path = tmp.path().join(format!("s.{ext}"));
-            let t = cuqds::calibrate::read_scores(&path).map_err(|e| e.to_string())?;
+            let t = cuqds::verbs::calibrate::read_scores(&path).map_err(|e| e.to_string())?;
             let n = t.score.len();
             assert!(
                 t.sigma.as_ref().is_none_or(|s| s.len() == n),
@@ -453,8 +453,9 @@ fn fuzz_scores(name: &'static str, ext: &'static str, seed: Vec<u8>) {
             let val = t
                 .is_val
                 .is_none()
-                .then_some(cuqds::calibrate::ValSplit::Fraction(0.5));
-            let s = cuqds::calibrate::split_streams(&path, &t, val).map_err(|e| e.to_string())?;
+                .then_some(cuqds::verbs::calibrate::ValSplit::Fraction(0.5));
+            let s = cuqds::verbs::calibrate::split_streams(&path, &t, val)
+                .map_err(|e| e.to_string())?;
             assert_eq!(s.val.len() + s.test.len(), n, "every row in one stream");
             Ok(())
         })
@@ -523,12 +524,13 @@ fn evaluate_seeds() -> [(Vec<u8>, Vec<u8>); 2] {
 fn evaluate_case(ext: &str, truth: Vec<u8>, preds: Vec<u8>) -> Result<(), String> {
     let (t, p) = (format!("truth.{ext}"), format!("preds.{ext}"));
     let tmp = write_tree(&[(t.clone(), truth), (p.clone(), preds)]);
-    let truth = cuqds::evaluate::truth_from_file(&tmp.path().join(t)).map_err(|e| e.to_string())?;
+    let truth =
+        cuqds::verbs::evaluate::truth_from_file(&tmp.path().join(t)).map_err(|e| e.to_string())?;
     assert!(truth
         .futures
         .values()
         .all(|f| f.len() == 2 * truth.pred_len));
-    let r = cuqds::evaluate::evaluate(&tmp.path().join(p), &truth, &[1, 2], 2.0)
+    let r = cuqds::verbs::evaluate::evaluate(&tmp.path().join(p), &truth, &[1, 2], 2.0)
         .map_err(|e| e.to_string())?;
     assert_eq!(r.samples, truth.futures.len(), "every truth sample scored");
     Ok(())
@@ -572,7 +574,7 @@ fn seeds_parse() {
     let (csv, pq) = score_seeds();
     for (ext, b) in [("csv", csv), ("parquet", pq)] {
         let tmp = write_tree(&[(format!("s.{ext}"), b)]);
-        let t = cuqds::calibrate::read_scores(&tmp.path().join(format!("s.{ext}"))).unwrap();
+        let t = cuqds::verbs::calibrate::read_scores(&tmp.path().join(format!("s.{ext}"))).unwrap();
         assert!(t.score.len() >= 40, "{ext}");
     }
     let [a, b] = evaluate_seeds();
@@ -602,7 +604,7 @@ fn parquet_decoder_panics_are_input_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let truth_path = tmp.path().join("truth.parquet");
     std::fs::write(&truth_path, &truth).unwrap();
-    let truth = cuqds::evaluate::truth_from_file(&truth_path).unwrap();
+    let truth = cuqds::verbs::evaluate::truth_from_file(&truth_path).unwrap();
     let mut panics = [0usize; 2];
     for (k, seed) in [preds, scores].into_iter().enumerate() {
         for i in seed.len().saturating_sub(250)..seed.len() {
@@ -616,8 +618,8 @@ fn parquet_decoder_panics_are_input_errors() {
                 }
                 panics[k] += 1;
                 let err = match k {
-                    0 => cuqds::evaluate::evaluate(&path, &truth, &[1], 2.0).map(|_| ()),
-                    _ => cuqds::calibrate::read_scores(&path).map(|_| ()),
+                    0 => cuqds::verbs::evaluate::evaluate(&path, &truth, &[1], 2.0).map(|_| ()),
+                    _ => cuqds::verbs::calibrate::read_scores(&path).map(|_| ()),
                 }
                 .expect_err("a file the decoder panics on is not valid")
                 .to_string();

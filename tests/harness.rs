@@ -321,7 +321,7 @@ fn committed_regression_baseline_holds() {
     );
     // A perturbed baseline is reported as a regression with exit code 1 and a diff.
     let text = std::fs::read_to_string(&baseline).unwrap();
-    let b: cuqds::check::Baseline = serde_yaml::from_str(&text).unwrap();
+    let b: cuqds::verbs::check::Baseline = serde_yaml::from_str(&text).unwrap();
     let mut worse = b.clone();
     let cr = worse.cells[2].metrics.get_mut("cr").unwrap();
     *cr = cr.map(|v| v + 0.01);

@@ -42,6 +42,9 @@ fn main() {
         .cpp(true)
         .pic(true)
         .warnings(false)
+        // A thin C interface: its compile time is libtorch's headers, its run time is
+        // AOTInductor's; -O1 halves the former and does not touch the latter.
+        .opt_level(1)
         .include(&include)
         .include(include.join("torch/csrc/api/include"))
         .flag("-std=c++17")

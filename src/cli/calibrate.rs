@@ -1,7 +1,7 @@
 //! `cuqds calibrate SCORES --out DIR`: calibrators on an external score stream
-//! (`crate::calibrate`, docs/calibrate.md).
-use crate::calibrate::{self, Options, ValSplit};
+//! (`crate::verbs::calibrate`, docs/calibrate.md).
 use crate::error::Result;
+use crate::verbs::calibrate::{self, Options, ValSplit};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]

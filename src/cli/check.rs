@@ -1,6 +1,7 @@
-//! `cuqds check RUN_DIR --baseline FILE [--update]`: metric regression check.
-use crate::check::{self, Outcome};
+//! `cuqds check RUN_DIR --baseline FILE [--update] [--fail-on worse|any]`: metric
+//! regression check (the baseline schema is in `verbs::check`).
 use crate::error::{Error, Result};
+use crate::verbs::check::{self, FailOn};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -11,6 +12,10 @@ pub struct Args {
     /// Write the run's metrics as the new baseline (keeping its tolerances).
     #[arg(long)]
     pub update: bool,
+    /// `worse`: fail on worse or missing metrics and missing cells (improvements, new
+    /// and renamed cells are reported); `any`: fail on every difference.
+    #[arg(long, value_enum, default_value_t = FailOn::Worse)]
+    pub fail_on: FailOn,
 }
 
 pub fn exec(a: Args) -> Result<()> {
@@ -20,18 +25,23 @@ pub fn exec(a: Args) -> Result<()> {
         println!("wrote {base} ({cells} cells)");
         return Ok(());
     }
-    match check::check_run(&a.run_dir, &a.baseline)? {
-        Outcome::Clean { cells } => {
-            let run = a.run_dir.display();
-            println!("{run}: no regressions against {base} ({cells} cells)");
-            Ok(())
-        }
-        Outcome::Regressions(r) => {
-            println!("{}", check::render(&r));
-            Err(Error::failed(format!(
-                "{} regression(s) against {base}",
-                r.len()
-            )))
-        }
+    let c = check::check_run(&a.run_dir, &a.baseline)?;
+    print!("{}", check::render(&c));
+    let failures = c.failures(a.fail_on);
+    let run = a.run_dir.display();
+    if failures == 0 {
+        println!(
+            "{run}: no regressions against {base} ({} cells; {} finding(s) reported)",
+            c.cells,
+            c.findings.len()
+        );
+        return Ok(());
     }
+    Err(Error::failed(format!(
+        "{failures} regression(s) against {base} (--fail-on {})",
+        match a.fail_on {
+            FailOn::Worse => "worse",
+            FailOn::Any => "any",
+        }
+    )))
 }

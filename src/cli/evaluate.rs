@@ -1,7 +1,7 @@
 //! `cuqds evaluate PREDICTIONS --truth F | --config C`: Argoverse metrics of external
-//! predictions (`crate::evaluate`, docs/evaluate.md).
+//! predictions (`crate::verbs::evaluate`, docs/evaluate.md).
 use crate::error::{Error, Result};
-use crate::evaluate;
+use crate::verbs::evaluate;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]

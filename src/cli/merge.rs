@@ -11,6 +11,6 @@ pub struct Args {
 }
 
 pub fn exec(a: Args) -> Result<()> {
-    println!("{}", crate::merge::merge(&a.dirs, &a.out)?);
+    println!("{}", crate::verbs::merge::merge(&a.dirs, &a.out)?);
     Ok(())
 }

@@ -13,7 +13,7 @@ pub fn exec(a: Args) -> Result<()> {
         .first()
         .map(|r| r.info.change_points.clone())
         .unwrap_or_default();
-    let files = crate::plot::plot_run(&a.run_dir, &exp, &cps).map_err(Error::failed)?;
+    let files = crate::verbs::plot::plot_run(&a.run_dir, &exp, &cps).map_err(Error::failed)?;
     for f in files {
         println!("{}", f.display());
     }

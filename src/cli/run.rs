@@ -47,7 +47,7 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
 pub fn exec(a: Args, progress: Progress, backend: &dyn Backend) -> Result<()> {
     let full = config::load_with(&a.config, backend.families())?;
     if a.dry_run {
-        print!("{}", crate::output::tables::dry_run(&full));
+        print!("{}", crate::report::cells::dry_run(&full));
         return Ok(());
     }
     let exp = match a.shard {
@@ -115,7 +115,7 @@ fn draw_plots(dir: &Path, exp: &Experiment, results: &[CellResult], progress: &P
         .first()
         .map(|r| r.info.change_points.clone())
         .unwrap_or_default();
-    match crate::plot::plot_run(dir, exp, &cps) {
+    match crate::verbs::plot::plot_run(dir, exp, &cps) {
         Ok(files) => {
             let at = dir.join("plots");
             progress.note(format!("{} plot file(s) in {}", files.len(), at.display()))

@@ -1,4 +1,4 @@
-//! `cuqds slurm CONFIG --shards N`: Slurm scripts for a sharded run (`crate::slurm`).
+//! `cuqds slurm CONFIG --shards N`: Slurm scripts for a sharded run (`crate::verbs::slurm`).
 use crate::config;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
@@ -32,7 +32,7 @@ pub fn exec(a: Args) -> Result<()> {
     }
     let out = a.out.unwrap_or_else(|| exp.output_dir());
     let binary = std::env::current_exe().map_err(|e| Error::failed(e.to_string()))?;
-    let o = crate::slurm::SlurmOptions {
+    let o = crate::verbs::slurm::SlurmOptions {
         config: a.config,
         shards: a.shards,
         out,
@@ -44,7 +44,7 @@ pub fn exec(a: Args) -> Result<()> {
         extra: a.extra,
         job_name: format!("cuqds-{}", exp.name),
     };
-    for path in crate::slurm::write_scripts(&o)? {
+    for path in crate::verbs::slurm::write_scripts(&o)? {
         println!("{}", path.display());
     }
     Ok(())

@@ -61,6 +61,7 @@ impl Matrix {
         let (axes, values) = matrix_axes(&matrix, problems);
         let exclude = rules(exclude.as_ref(), "exclude", &axes, problems);
         let include = rules(include.as_ref(), "include", &axes, problems);
+        excludes_match(&exclude, &axes, &values, problems);
         Matrix {
             axes,
             values,
@@ -156,6 +157,28 @@ impl CellDoc {
             }
         }
         p
+    }
+}
+
+/// Every value of an `exclude` rule is a value of its axis: a rule that matches no cell
+/// (a misspelt value) is a problem naming the rule and listing the axis' values.
+fn excludes_match(rules: &[Rule], axes: &[String], values: &[Vec<Value>], problems: &mut Problems) {
+    for (i, rule) in rules.iter().enumerate() {
+        for (a, v) in rule {
+            let Some(vals) = values.get(*a) else { continue };
+            if !vals.iter().any(|x| x == v || show(x) == show(v)) {
+                let shown: Vec<String> = vals.iter().map(show).collect();
+                problems.push(
+                    format!("matrix.exclude[{i}].{}", axes[*a]),
+                    format!(
+                        "`{}` is not a value of axis `{}`, so the rule excludes nothing; values: {}",
+                        show(v),
+                        axes[*a],
+                        shown.join(", ")
+                    ),
+                );
+            }
+        }
     }
 }
 

@@ -17,19 +17,21 @@
 mod built;
 mod cell;
 mod matrix;
+mod tables;
 mod train;
 
 pub use built::Built;
 
 pub use cell::{CellConfig, MetricsConfig, OutputConfig};
 pub use matrix::show;
+pub use tables::{plugin_name, preset, uq_quality_title, Pivot, TableSpec, PRESETS};
 pub use train::{DeviceChoice, Optimizer, Schedule, TrainConfig};
 
+pub use crate::error::ConfigError;
 use cuqds_contract::params::{kind_of, unknown_name};
 use cuqds_contract::{BuildCtx, PluginSpec, Problems};
 use matrix::Matrix;
 use serde_yaml::{Mapping, Value};
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 /// One cell of the experiment matrix.
@@ -41,6 +43,33 @@ pub struct Cell {
     /// (axis, value) pairs that distinguish this cell, in matrix order.
     pub axes: Vec<(String, String)>,
     pub config: CellConfig,
+}
+
+/// The plugins a table row is named by where the run does not vary them, so that a
+/// table of a single-cell run (or of one axis of a matrix) says what it shows.
+pub const NAMED_BY: [&str; 3] = ["model", "estimator", "calibrator"];
+
+impl Cell {
+    /// The label of one of the cell's plugins ([`NAMED_BY`]), as a matrix axis shows it.
+    pub fn plugin_label(&self, axis: &str) -> String {
+        let spec = match axis {
+            "model" => &self.config.model,
+            "estimator" => &self.config.estimator,
+            _ => &self.config.calibrator,
+        };
+        show(&serde_yaml::to_value(spec).unwrap_or_default())
+    }
+
+    /// The matrix axes, followed by those of [`NAMED_BY`] that are not axes.
+    pub fn named_axes(&self) -> Vec<(String, String)> {
+        let mut axes = self.axes.clone();
+        for a in NAMED_BY {
+            if !axes.iter().any(|(n, _)| n == a) {
+                axes.push((a.to_string(), self.plugin_label(a)));
+            }
+        }
+        axes
+    }
 }
 
 /// A checked experiment file.
@@ -56,7 +85,7 @@ pub struct Experiment {
     /// The file's YAML as read.
     pub source: String,
     /// Extra tables (presets of the paper's tables, pivots) for `tables.md`.
-    pub tables: Vec<crate::report::TableSpec>,
+    pub tables: Vec<TableSpec>,
     /// The plugins built while the cells were checked, for the run to take.
     pub plugins: Built,
 }
@@ -88,31 +117,6 @@ impl Experiment {
         out
     }
 }
-
-/// A file that could not be read or has problems.
-#[derive(Debug)]
-pub struct ConfigError {
-    pub file: PathBuf,
-    pub problems: Problems,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let n = self.problems.0.len();
-        write!(
-            f,
-            "{}: {n} problem{}",
-            self.file.display(),
-            if n == 1 { "" } else { "s" }
-        )?;
-        for p in &self.problems.0 {
-            write!(f, "\n  - {p}")?;
-        }
-        Ok(())
-    }
-}
-
-impl std::error::Error for ConfigError {}
 
 const TOP_KEYS: &[&str] = &[
     "name",
@@ -226,10 +230,13 @@ pub fn parse_with(
         problems.push("matrix", "the matrix has no cells");
     }
     let ids = cell_ids(configs.len());
-    let cells = ids
+    let cells: Vec<Cell> = ids
         .zip(configs)
         .map(|(id, (axes, config))| Cell { id, axes, config })
         .collect();
+    if !cells.is_empty() {
+        tables::check_pivots(&tables, &cells, &mut problems);
+    }
     problems.into_result(Experiment {
         name,
         file: PathBuf::new(),
@@ -276,21 +283,19 @@ fn experiment_name(root: &Mapping, default_name: &str, problems: &mut Problems) 
 }
 
 /// The `tables:` section: presets must exist, pivots must name metrics.
-fn tables(root: &Mapping, problems: &mut Problems) -> Vec<crate::report::TableSpec> {
-    let tables: Vec<crate::report::TableSpec> = cell::section(root, "tables", problems);
+fn tables(root: &Mapping, problems: &mut Problems) -> Vec<TableSpec> {
+    let tables: Vec<TableSpec> = cell::section(root, "tables", problems);
     for (i, t) in tables.iter().enumerate() {
         match t {
-            crate::report::TableSpec::Preset { preset }
-                if crate::report::preset(preset).is_none() =>
-            {
+            TableSpec::Preset { preset: name } if preset(name).is_none() => {
                 problems.0.push(unknown_name(
                     &format!("tables[{i}].preset"),
                     "table preset",
-                    preset,
-                    crate::report::PRESETS.iter().copied(),
+                    name,
+                    PRESETS.iter().copied(),
                 ))
             }
-            crate::report::TableSpec::Pivot(p) if p.metrics.is_empty() => problems.push(
+            TableSpec::Pivot(p) if p.metrics.is_empty() => problems.push(
                 format!("tables[{i}].metrics"),
                 "expected a non-empty list of metric names",
             ),

@@ -3,21 +3,26 @@
 //! looks complete.
 //!
 //! [`records`] holds the serde types of the run directory's files, [`writer`] the one
-//! [`RunWriter`] that writes them, [`reader`] reads them back, [`tables`] renders the
-//! tables, [`skill`] compares cells for the `uq_quality` table, [`lock`] keeps one
-//! writer per run directory.
+//! [`RunWriter`] that writes them, [`reader`] reads the records back, [`tabular`] is the
+//! one reader of table files (CSV and Parquet), [`skill`] compares cells for the
+//! `uq_quality` table, [`lock`] keeps one writer per run directory.
+//!
+//! Layer: above `report` (it writes the tables that `report` renders).
 pub mod fault;
 pub mod lock;
 pub mod reader;
 pub mod records;
 pub mod skill;
-pub mod tables;
+pub mod tabular;
 pub mod writer;
 
+pub use crate::error::OutputError;
 use crate::metrics::Metrics;
+use crate::report::SummaryRow;
 use arrow::array::{ArrayRef, BooleanArray, Float64Array, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
+use cuqds_contract::PluginError;
 pub use lock::RunLock;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -27,18 +32,6 @@ pub use reader::load_run;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 pub use writer::RunWriter;
-
-#[derive(Debug, thiserror::Error)]
-pub enum OutputError {
-    #[error("cannot write {path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot write {path}: {message}")]
-    Format { path: PathBuf, message: String },
-}
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
     move |source| OutputError::Io {
@@ -140,27 +133,43 @@ pub fn write_parquet(
     })
 }
 
-/// The float columns `names` of a Parquet file (null = `None`), in that order; an error
-/// names the file and a missing column.
-pub fn read_f64_columns(path: &Path, names: &[&str]) -> Result<Vec<Vec<Option<f64>>>, String> {
-    use arrow::array::Array;
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut out = vec![Vec::new(); names.len()];
-    for batch in reader {
-        let batch = batch.map_err(|e| format!("{}: {e}", path.display()))?;
-        for (name, col) in names.iter().zip(&mut out) {
-            let a = batch
-                .column_by_name(name)
-                .and_then(|c| c.as_any().downcast_ref::<Float64Array>())
-                .ok_or_else(|| format!("{}: no float column `{name}`", path.display()))?;
-            col.extend((0..a.len()).map(|i| (!a.is_null(i)).then(|| a.value(i))));
+/// The float columns `names` of a table file (null = `None`), in that order.
+pub fn read_f64_columns(path: &Path, names: &[&str]) -> Result<Vec<Vec<Option<f64>>>, PluginError> {
+    let t = tabular::Table::read(path)?;
+    names.iter().map(|n| t.f64s(n)).collect()
+}
+
+/// Read `summary.parquet` back into rows: text columns other than `cell` are axes,
+/// the other columns are metrics (null = not applicable).
+pub fn read_summary(path: &Path) -> Result<Vec<SummaryRow>, PluginError> {
+    let t = tabular::Table::read(path)?;
+    if !t.is_text("cell") {
+        return Err(t.error(
+            None,
+            "no text column `cell`: not a summary.parquet of cuqds",
+        ));
+    }
+    let cells = t.required_texts("cell")?;
+    let mut rows: Vec<SummaryRow> = cells
+        .into_iter()
+        .map(|cell| SummaryRow {
+            cell,
+            axes: Vec::new(),
+            metrics: Metrics::default(),
+        })
+        .collect();
+    for name in t.names().iter().filter(|n| *n != "cell") {
+        if t.is_text(name) {
+            for (r, v) in rows.iter_mut().zip(t.texts(name)?) {
+                r.axes.push((name.clone(), v.unwrap_or_default()));
+            }
+        } else {
+            for (r, v) in rows.iter_mut().zip(t.f64s(name)?) {
+                r.metrics.push(name.clone(), v);
+            }
         }
     }
-    Ok(out)
+    Ok(rows)
 }
 
 /// A metric value for JSON: finite numbers as numbers, ±inf as the strings "inf" /

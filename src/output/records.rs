@@ -13,9 +13,9 @@
 //! [`Metric`]: finite numbers as numbers, ±inf as `"inf"` / `"-inf"` (JSON has no
 //! infinity), not applicable as `null`.
 use crate::config::CellConfig;
+use crate::config::TableSpec;
 use crate::metrics::uq::{Bin, Strata};
 use crate::metrics::Metrics;
-use crate::report::TableSpec;
 use cuqds_contract::DatasetInfo;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::collections::BTreeMap;

@@ -26,12 +26,11 @@ fn step_scores(dir: &Path, r: &CellResult) -> Result<Option<Vec<f64>>, OutputErr
     if !path.exists() {
         return Ok(None);
     }
-    let cols = read_f64_columns(&path, &["sigma", "q", "score"]).map_err(|message| {
-        OutputError::Format {
+    let cols =
+        read_f64_columns(&path, &["sigma", "q", "score"]).map_err(|e| OutputError::Format {
             path: path.clone(),
-            message,
-        }
-    })?;
+            message: e.to_string(),
+        })?;
     let alpha = r.cell.config.alpha;
     Ok((0..cols[0].len())
         .map(|t| {

@@ -13,10 +13,11 @@
 //!
 //! Every file goes through [`super::write_atomic`] (temporary name, fsync, rename).
 use super::records::{self, CellRecord, Manifest, ManifestCell, SummaryEntry, Timings};
-use super::{tables, write_parquet, write_text, Column, OutputError};
+use super::{write_parquet, write_text, Column, OutputError};
 use crate::config::{Cell, Experiment};
 use crate::metrics::Metrics;
 use crate::pipeline::{CellResult, CellSink, StepColumns};
+use crate::report::cells as tables;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -128,7 +129,11 @@ impl RunWriter {
 
     /// `summary.parquet` and `summary.json`.
     pub fn write_summary_files(&self, s: &Summary) -> Result<(), OutputError> {
-        let names = super::metric_names(s.metrics.iter().copied());
+        // Metric columns in name order, as `summary.json`'s keys: a run, `cuqds tables`
+        // and `--resume` (which read the metrics back from sorted records) then write
+        // the same bytes.
+        let mut names = super::metric_names(s.metrics.iter().copied());
+        names.sort();
         let mut cols: Vec<(String, Column)> = s
             .labels
             .iter()

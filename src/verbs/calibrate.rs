@@ -19,15 +19,18 @@
 use crate::error::{Error, Result};
 use crate::metrics::{self, names, Metrics};
 use crate::output::records::{self, SummaryEntry};
-use crate::output::{tables, writer::Summary, Column, RunWriter};
+use crate::output::tabular::Table;
+use crate::output::{writer::Summary, Column, RunWriter};
 use crate::pipeline::calibrate::calibrate as run_calibrator;
+use crate::report::cells as tables;
 use cuqds_contract::{is_miss, BuildCtx, PluginError, PluginSpec, Problems};
 use cuqds_plugins::CALIBRATORS;
 use std::path::{Path, PathBuf};
 
-/// Bad input data: the file, the line / row and column where known, and the reason.
-fn bad(file: &Path, location: Option<String>, reason: impl Into<String>) -> Error {
-    PluginError::input(file.display(), location, reason).into()
+/// Bad input data at row `i`, column `col` of a score file.
+fn bad(t: &Table, i: usize, col: &str, reason: impl Into<String>) -> Error {
+    let at = format!("{}, column `{col}`", t.at(i));
+    PluginError::input(t.path().display(), Some(at), reason).into()
 }
 
 /// How the rows are split into validation and test streams when there is no `split`
@@ -79,241 +82,56 @@ pub struct CalibratorResult {
 
 /// Read a Parquet or CSV score file (chosen by extension).
 pub fn read_scores(path: &Path) -> Result<ScoreTable> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
-    match ext.as_deref() {
-        Some("csv") => {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
-            parse_csv(path, &text)
-        }
-        Some("parquet") | Some("pq") => read_parquet(path),
-        _ => Err(bad(
-            path,
-            None,
-            "unknown file type: expected a .csv or .parquet file",
-        )),
-    }
+    scores_of(&Table::read(path)?)
 }
 
-fn parse_split(path: &Path, loc: String, v: &str) -> Result<bool> {
-    match v.trim().to_ascii_lowercase().as_str() {
-        "val" | "validation" => Ok(true),
-        "test" => Ok(false),
-        other => Err(bad(
-            path,
-            Some(format!("{loc}, column `split`")),
-            format!("expected `val` or `test`, found `{other}`"),
-        )),
-    }
-}
-
-/// `loc` is the line or row; the column is added to it.
-fn check_value(path: &Path, loc: String, col: &str, v: f64) -> Result<f64> {
-    let at = || Some(format!("{loc}, column `{col}`"));
-    match col {
-        "score" if v.is_nan() => Err(bad(path, at(), "NaN is not a score")),
-        "sigma" if !(v.is_finite() && v > 0.0) => Err(bad(
-            path,
-            at(),
-            format!("expected a finite number > 0, found {v}"),
-        )),
-        _ => Ok(v),
-    }
-}
-
-/// Split one CSV line into fields; double quotes may enclose a field ("" is a quote).
-fn csv_fields(line: &str) -> Result<Vec<String>, String> {
-    let mut out = Vec::new();
-    let mut cur = String::new();
-    let mut chars = line.chars().peekable();
-    let mut quoted = false;
-    while let Some(c) = chars.next() {
-        match (c, quoted) {
-            ('"', true) if chars.peek() == Some(&'"') => {
-                cur.push('"');
-                chars.next();
-            }
-            ('"', true) => quoted = false,
-            ('"', false) if cur.trim().is_empty() => {
-                cur.clear();
-                quoted = true;
-            }
-            (',', false) => out.push(std::mem::take(&mut cur)),
-            (c, _) => cur.push(c),
-        }
-    }
-    if quoted {
-        return Err("unterminated quoted field".into());
-    }
-    out.push(cur);
-    Ok(out.into_iter().map(|f| f.trim().to_string()).collect())
-}
-
+/// Parse CSV text as a score file (`path` names it in errors).
 pub fn parse_csv(path: &Path, text: &str) -> Result<ScoreTable> {
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let Some((hline, header)) = lines.next() else {
-        return Err(bad(
-            path,
-            None,
-            "the file is empty (expected a header line)",
-        ));
-    };
-    let header = csv_fields(header.trim_start_matches('\u{feff}'))
-        .map_err(|e| bad(path, Some(format!("line {}", hline + 1)), e))?;
-    let find = |name: &str| header.iter().position(|h| h == name);
-    let Some(score_col) = find("score") else {
-        return Err(bad(
-            path,
-            Some(format!("line {}", hline + 1)),
-            format!(
-                "no `score` column in the header (found: {})",
-                header.join(", ")
-            ),
-        ));
-    };
-    let (sigma_col, split_col) = (find("sigma"), find("split"));
-    let mut t = ScoreTable {
-        sigma: sigma_col.map(|_| Vec::new()),
-        is_val: split_col.map(|_| Vec::new()),
-        ..ScoreTable::default()
-    };
-    for (i, line) in lines {
-        let loc = |col: &str| format!("line {}, column `{col}`", i + 1);
-        let f = csv_fields(line).map_err(|e| bad(path, Some(format!("line {}", i + 1)), e))?;
-        if f.len() != header.len() {
-            return Err(bad(
-                path,
-                Some(format!("line {}", i + 1)),
-                format!("{} fields, the header has {}", f.len(), header.len()),
-            ));
-        }
-        let num = |col: usize, name: &str| -> Result<f64> {
-            let v: f64 = f[col].parse().map_err(|_| {
-                bad(
-                    path,
-                    Some(loc(name)),
-                    format!("expected a number, found `{}`", f[col]),
-                )
-            })?;
-            check_value(path, format!("line {}", i + 1), name, v)
-        };
-        t.score.push(num(score_col, "score")?);
-        if let (Some(c), Some(v)) = (sigma_col, t.sigma.as_mut()) {
-            v.push(num(c, "sigma")?);
-        }
-        if let (Some(c), Some(v)) = (split_col, t.is_val.as_mut()) {
-            v.push(parse_split(path, format!("line {}", i + 1), &f[c])?);
-        }
-    }
-    Ok(t)
+    scores_of(&Table::parse_csv(path, text)?)
 }
 
-/// [`read_parquet_unguarded`] with a decoder panic (malformed file) as an input error.
-fn read_parquet(path: &Path) -> Result<ScoreTable> {
-    cuqds_contract::catch_decoder_panic(|| read_parquet_unguarded(path)).unwrap_or_else(|msg| {
-        Err(bad(
-            path,
-            None,
-            format!("not a readable Parquet file (the decoder failed: {msg})"),
-        ))
-    })
-}
-
-fn read_parquet_unguarded(path: &Path) -> Result<ScoreTable> {
-    use arrow::array::{Array, AsArray};
-    use arrow::datatypes::{DataType, Float64Type};
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let file =
-        std::fs::File::open(path).map_err(|e| bad(path, None, format!("cannot open: {e}")))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| bad(path, None, format!("not a readable Parquet file: {e}")))?;
-    let schema = builder.schema().clone();
-    let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
-    if !names.contains(&"score") {
-        return Err(bad(
-            path,
-            None,
-            format!("no `score` column (found: {})", names.join(", ")),
-        ));
+/// The `score` column and the optional `sigma` and `split` columns of a table.
+fn scores_of(t: &Table) -> Result<ScoreTable> {
+    t.require(&["score"])?;
+    let score = t.required_f64s("score")?;
+    if let Some(i) = score.iter().position(|v| v.is_nan()) {
+        return Err(bad(t, i, "score", "NaN is not a score"));
     }
-    let has = |n: &str| names.contains(&n);
-    let mut t = ScoreTable {
-        sigma: has("sigma").then(Vec::new),
-        is_val: has("split").then(Vec::new),
-        ..ScoreTable::default()
-    };
-    let reader = builder
-        .build()
-        .map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
-    let mut row0 = 0usize;
-    for batch in reader {
-        let batch = batch.map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
-        let numeric = |name: &str| -> Result<Vec<f64>> {
-            let col = batch.column_by_name(name).expect("column in the schema");
-            if !col.data_type().is_numeric() {
-                return Err(bad(
-                    path,
-                    Some(format!("column `{name}`")),
-                    format!("expected a numeric column, found {}", col.data_type()),
-                ));
+    let sigma = match t.has("sigma") {
+        false => None,
+        true => {
+            let sigma = t.required_f64s("sigma")?;
+            if let Some(i) = sigma.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+                let found = format!("expected a finite number > 0, found {}", sigma[i]);
+                return Err(bad(t, i, "sigma", found));
             }
-            let f = arrow::compute::cast(col, &DataType::Float64)
-                .map_err(|e| bad(path, Some(format!("column `{name}`")), e.to_string()))?;
-            let f = f.as_primitive::<Float64Type>();
-            (0..f.len())
-                .map(|i| {
-                    let loc = format!("row {}, column `{name}`", row0 + i + 1);
-                    if f.is_null(i) {
-                        return Err(bad(path, Some(loc), "missing value"));
-                    }
-                    check_value(path, format!("row {}", row0 + i + 1), name, f.value(i))
+            Some(sigma)
+        }
+    };
+    let is_val = match t.has("split") {
+        false => None,
+        true => Some(
+            t.required_texts("split")?
+                .iter()
+                .enumerate()
+                .map(|(i, v)| match v.to_ascii_lowercase().as_str() {
+                    "val" | "validation" => Ok(true),
+                    "test" => Ok(false),
+                    other => Err(bad(
+                        t,
+                        i,
+                        "split",
+                        format!("expected `val` or `test`, found `{other}`"),
+                    )),
                 })
-                .collect()
-        };
-        t.score.extend(numeric("score")?);
-        if let Some(v) = t.sigma.as_mut() {
-            v.extend(numeric("sigma")?);
-        }
-        if let Some(v) = t.is_val.as_mut() {
-            v.extend(split_column(path, &batch, row0)?);
-        }
-        row0 += batch.num_rows();
-    }
-    Ok(t)
-}
-
-/// The `split` column of one record batch (rows numbered from `row0`): true = validation.
-fn split_column(
-    path: &Path,
-    batch: &arrow::record_batch::RecordBatch,
-    row0: usize,
-) -> Result<Vec<bool>> {
-    use arrow::array::{Array, AsArray};
-    let col = batch.column_by_name("split").expect("column in the schema");
-    let s = arrow::compute::cast(col, &arrow::datatypes::DataType::Utf8).map_err(|_| {
-        let found = format!("expected a string column, found {}", col.data_type());
-        bad(path, Some("column `split`".into()), found)
-    })?;
-    let s = s.as_string::<i32>();
-    (0..s.len())
-        .map(|i| {
-            let row = format!("row {}", row0 + i + 1);
-            if s.is_null(i) {
-                return Err(bad(
-                    path,
-                    Some(format!("{row}, column `split`")),
-                    "missing value",
-                ));
-            }
-            parse_split(path, row, s.value(i))
-        })
-        .collect()
+                .collect::<Result<Vec<bool>>>()?,
+        ),
+    };
+    Ok(ScoreTable {
+        score,
+        sigma,
+        is_val,
+    })
 }
 
 /// Split rows into the validation and test streams.
@@ -366,7 +184,12 @@ pub fn split_streams(path: &Path, t: &ScoreTable, val: Option<ValSplit>) -> Resu
         }
     }
     if s.test.is_empty() {
-        return Err(bad(path, None, "the test stream is empty (no `test` rows)"));
+        let e = PluginError::input(
+            path.display(),
+            None,
+            "the test stream is empty (no `test` rows)",
+        );
+        return Err(e.into());
     }
     Ok(s)
 }

@@ -3,11 +3,16 @@
 //! remaining axes such as seeds), and Markdown / CSV / LaTeX (booktabs) rendering.
 //! Everything here works from [`SummaryRow`]s, so `cuqds tables RUN_DIR` re-renders
 //! from `summary.parquet` without rerunning, and new plugins need no code here.
-use crate::metrics::uq::{self, Skill};
+//!
+//! Layer: above `config` (the table requests, [`crate::config::TableSpec`]) and
+//! `pipeline` (results); below `output`, which reads the rows and writes the text this
+//! module renders. [`cells`] renders the per-cell tables of a run.
+use crate::config::{preset, Pivot};
+use crate::metrics::uq::Skill;
 use crate::metrics::{names, Metrics};
-use crate::output::tables::fmt_metric;
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+
+pub mod cells;
 
 /// One cell of a run's summary.
 #[derive(Debug, Clone, PartialEq)]
@@ -26,136 +31,7 @@ impl SummaryRow {
     }
 }
 
-/// A pivot table: `rows` × `cols` axes, one column group per metric.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Pivot {
-    pub title: String,
-    pub rows: Vec<String>,
-    pub cols: Vec<String>,
-    pub metrics: Vec<String>,
-    /// Keep cells whose axis value (or its plugin name, the part before `(`) is one of
-    /// the listed values.
-    #[serde(rename = "where")]
-    pub filter: BTreeMap<String, Vec<String>>,
-}
-
-/// A table request in a config's `tables:` list.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum TableSpec {
-    Preset { preset: String },
-    Pivot(Pivot),
-}
-
-pub const PRESETS: &[&str] = &[
-    "accuracy",
-    "nll_cr",
-    "uc",
-    "gpr_vs_direct",
-    "cp_vs_pcontrol",
-    "uq_quality",
-];
-
-fn accuracy_metrics() -> Vec<String> {
-    [
-        "min_ade_6",
-        "min_fde_6",
-        "mr_6",
-        "min_ade_1",
-        "min_fde_1",
-        "mr_1",
-    ]
-    .map(String::from)
-    .to_vec()
-}
-
-fn strs(v: &[&str]) -> Vec<String> {
-    v.iter().map(|s| s.to_string()).collect()
-}
-
-/// The paper's tables (SPEC §8) as pivots over the axes `model`, `estimator`,
-/// `calibrator` (each used only where the run has it).
-pub fn preset(name: &str) -> Option<Pivot> {
-    let mut filter = BTreeMap::new();
-    let p = match name {
-        "accuracy" => {
-            filter.insert("estimator".into(), strs(&["none", "spci", "gpr"]));
-            Pivot {
-                title: "Table 1 — accuracy: base vs +SPCI vs +CUQDS".into(),
-                rows: strs(&["model"]),
-                cols: strs(&["estimator"]),
-                metrics: accuracy_metrics(),
-                filter,
-            }
-        }
-        "nll_cr" => {
-            filter.insert("estimator".into(), strs(&["spci", "gpr"]));
-            filter.insert("calibrator".into(), strs(&["p_control"]));
-            Pivot {
-                title: "Table 2 — NLL and CR: +SPCI vs +CUQDS (P-control)".into(),
-                rows: strs(&["model"]),
-                cols: strs(&["estimator"]),
-                metrics: strs(&["nll", "cr"]),
-                filter,
-            }
-        }
-        "uc" => {
-            filter.insert("estimator".into(), strs(&["gpr"]));
-            filter.insert("calibrator".into(), strs(&["none", "p_control"]));
-            Pivot {
-                title: "Table 3 — CR with vs without the calibrator (UC), +CUQDS".into(),
-                // One row per gpr configuration (e.g. `variant: paper` next to the
-                // default), rather than their mean.
-                rows: strs(&["model", "estimator"]),
-                cols: strs(&["calibrator"]),
-                metrics: strs(&["cr"]),
-                filter,
-            }
-        }
-        "gpr_vs_direct" => {
-            filter.insert("estimator".into(), strs(&["gpr", "direct"]));
-            Pivot {
-                title: "Table 4 — GPR vs direct modelling (accuracy)".into(),
-                rows: strs(&["model"]),
-                cols: strs(&["estimator"]),
-                metrics: accuracy_metrics(),
-                filter,
-            }
-        }
-        "cp_vs_pcontrol" => {
-            filter.insert("estimator".into(), strs(&["gpr"]));
-            filter.insert("calibrator".into(), strs(&["split_cp", "p_control"]));
-            Pivot {
-                title: "Table 5 — split CP vs P-control (CR), +CUQDS".into(),
-                rows: strs(&["model", "estimator"]),
-                cols: strs(&["calibrator"]),
-                metrics: strs(&["cr"]),
-                filter,
-            }
-        }
-        // Evaluated by [`uq_quality`] (its rows depend on the run, its skill column on
-        // the cells' steps); this form names its metrics for the config checks.
-        "uq_quality" => Pivot {
-            title: uq_quality_title(),
-            rows: strs(&["estimator"]),
-            cols: strs(&["calibrator"]),
-            metrics: names::UQ_TABLE
-                .iter()
-                .chain(&[names::INTERVAL_SCORE_SKILL])
-                .map(|s| s.to_string())
-                .collect(),
-            filter,
-        },
-        _ => return None,
-    };
-    Some(p)
-}
-
-/// The plugin name of an axis label: `p_control(beta=0.1)` → `p_control`.
-pub(crate) fn plugin_name(label: &str) -> &str {
-    label.split('(').next().unwrap_or(label)
-}
+pub use crate::config::plugin_name;
 
 /// A rendered table: header and string cells.
 #[derive(Debug, Clone, PartialEq)]
@@ -337,19 +213,6 @@ pub fn skill_text(e: Option<&SkillEntry>) -> String {
     }
 }
 
-/// The title of the `uq_quality` table (it says how to read the skill column).
-pub fn uq_quality_title() -> String {
-    format!(
-        "Uncertainty quality — {skill} = 1 − IS / IS(constant, same other axes), \
-         [{lvl} % moving-block bootstrap over test steps, block ⌈n^(1/3)⌉, {b} resamples, \
-         seed {seed}]; ~: the interval contains 0",
-        skill = names::INTERVAL_SCORE_SKILL,
-        lvl = (uq::BOOTSTRAP_LEVEL * 100.0).round(),
-        b = uq::BOOTSTRAP_RESAMPLES,
-        seed = uq::BOOTSTRAP_SEED,
-    )
-}
-
 /// The `uq_quality` preset: estimators × the uncertainty-quality metrics at each
 /// calibrator, with the interval-score skill and its bootstrap interval from `skills`.
 /// A bootstrap interval is a statement about one cell, and intervals of several cells
@@ -387,17 +250,34 @@ pub fn uq_quality(rows: &[SummaryRow], skills: &Skills) -> Option<Table> {
     })
 }
 
+/// Format a metric for a table: 4 significant decimals, `inf`, or `–` when missing.
+pub fn fmt_metric(v: Option<f64>) -> String {
+    match v {
+        None => "–".into(),
+        Some(x) if x.is_infinite() => if x > 0.0 { "inf" } else { "-inf" }.into(),
+        Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
+        Some(x) => format!("{x:.4}"),
+    }
+}
+
+/// The one Markdown table renderer of the harness (GitHub pipe tables, via `tabled`).
+pub fn markdown_table(header: &[String], rows: &[Vec<String>]) -> String {
+    let mut b = tabled::builder::Builder::default();
+    b.push_record(header.to_vec());
+    for r in rows {
+        b.push_record(r.clone());
+    }
+    b.build()
+        .with(tabled::settings::Style::markdown())
+        .to_string()
+}
+
 impl Table {
     pub fn markdown(&self) -> String {
-        let mut b = tabled::builder::Builder::default();
-        b.push_record(self.header.clone());
-        for r in &self.rows {
-            b.push_record(r.clone());
-        }
         format!(
             "## {}\n\n{}\n",
             self.title,
-            b.build().with(tabled::settings::Style::markdown())
+            markdown_table(&self.header, &self.rows)
         )
     }
 
@@ -451,49 +331,10 @@ impl Table {
     }
 }
 
-/// Read `summary.parquet` back into rows: string columns other than `cell` are axes,
-/// float columns are metrics (null = not applicable).
-pub fn read_summary(path: &std::path::Path) -> Result<Vec<SummaryRow>, String> {
-    use arrow::array::{Array, Float64Array, StringArray};
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| format!("{}: not a readable Parquet file: {e}", path.display()))?;
-    let mut out = Vec::new();
-    for batch in reader {
-        let batch = batch.map_err(|e| format!("{}: {e}", path.display()))?;
-        let schema = batch.schema();
-        let cell = batch
-            .column_by_name("cell")
-            .and_then(|c| c.as_any().downcast_ref::<StringArray>())
-            .ok_or_else(|| format!("{}: no string column `cell`", path.display()))?;
-        for i in 0..batch.num_rows() {
-            let mut row = SummaryRow {
-                cell: cell.value(i).to_string(),
-                axes: Vec::new(),
-                metrics: Metrics::default(),
-            };
-            for (f, col) in schema.fields().iter().zip(batch.columns()) {
-                if f.name() == "cell" {
-                    continue;
-                }
-                if let Some(s) = col.as_any().downcast_ref::<StringArray>() {
-                    row.axes.push((f.name().clone(), s.value(i).to_string()));
-                } else if let Some(x) = col.as_any().downcast_ref::<Float64Array>() {
-                    row.metrics
-                        .push(f.name().clone(), (!x.is_null(i)).then(|| x.value(i)));
-                }
-            }
-            out.push(row);
-        }
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::{TableSpec, PRESETS};
 
     fn row(model: &str, est: &str, cal: &str, seed: &str, cr: f64) -> SummaryRow {
         SummaryRow {

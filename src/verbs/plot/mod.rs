@@ -5,8 +5,6 @@
 //! Written as SVG always and as PNG when a TrueType font is available for the labels
 //! (`CUQDS_FONT`, else DejaVu Sans or Liberation Sans from the system font folders).
 use crate::config::{Cell, Experiment};
-use arrow::array::{Array, BooleanArray, Float64Array};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
@@ -25,31 +23,11 @@ struct Series {
 type StepColumns = (Vec<Option<bool>>, Vec<Option<f64>>, Vec<Option<f64>>);
 
 fn read_steps(path: &Path) -> Result<StepColumns, String> {
-    let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    let (mut cov, mut q, mut w) = (Vec::new(), Vec::new(), Vec::new());
-    for batch in reader {
-        let batch = batch.map_err(|e| format!("{}: {e}", path.display()))?;
-        let f = |name: &str| {
-            batch
-                .column_by_name(name)
-                .and_then(|c| c.as_any().downcast_ref::<Float64Array>().cloned())
-                .ok_or_else(|| format!("{}: no float column `{name}`", path.display()))
-        };
-        let c = batch
-            .column_by_name("covered")
-            .and_then(|c| c.as_any().downcast_ref::<BooleanArray>().cloned())
-            .ok_or_else(|| format!("{}: no boolean column `covered`", path.display()))?;
-        let (qa, wa) = (f("q")?, f("half_width")?);
-        for i in 0..batch.num_rows() {
-            cov.push((!c.is_null(i)).then(|| c.value(i)));
-            q.push((!qa.is_null(i)).then(|| qa.value(i)));
-            w.push((!wa.is_null(i)).then(|| wa.value(i)));
-        }
-    }
-    Ok((cov, q, w))
+    let read = || -> Result<StepColumns, cuqds_contract::PluginError> {
+        let t = crate::output::tabular::Table::read(path)?;
+        Ok((t.bools("covered")?, t.f64s("q")?, t.f64s("half_width")?))
+    };
+    read().map_err(|e| e.to_string())
 }
 
 /// Trailing-window coverage, plotted from the first full window on.

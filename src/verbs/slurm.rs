@@ -106,7 +106,7 @@ pub fn scripts(o: &SlurmOptions) -> Vec<(String, String)> {
 
 /// Write the three scripts to `<out>/slurm/` (the `.sh` and `.sbatch` files
 /// executable); returns their paths.
-pub fn write_scripts(o: &SlurmOptions) -> Result<Vec<PathBuf>, crate::output::OutputError> {
+pub fn write_scripts(o: &SlurmOptions) -> Result<Vec<PathBuf>, crate::error::OutputError> {
     let mut written = Vec::new();
     for (name, text) in scripts(o) {
         let path = o.out.join("slurm").join(&name);

@@ -1,20 +1,9 @@
-//! The tables of a run (SPEC §8), rendered with `tabled`: accuracy, uncertainty and
-//! calibration, the calibrator league table, and the config's extra `tables:`.
-use crate::config::Experiment;
+//! The per-cell tables of a run (SPEC §8): accuracy, uncertainty and calibration, the
+//! calibrator league table, the config's extra `tables:`, and the dry run's cell list.
+use super::{fmt_metric, markdown_table, pivot, uq_quality, Skills, SummaryRow, Table};
+use crate::config::{preset, Experiment, TableSpec, NAMED_BY};
 use crate::metrics::{names, Metrics};
 use crate::pipeline::CellResult;
-use tabled::builder::Builder;
-use tabled::settings::Style;
-
-/// Format a metric for a table: 4 significant decimals, `inf`, or `–` when missing.
-pub fn fmt_metric(v: Option<f64>) -> String {
-    match v {
-        None => "–".into(),
-        Some(x) if x.is_infinite() => if x > 0.0 { "inf" } else { "-inf" }.into(),
-        Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
-        Some(x) => format!("{x:.4}"),
-    }
-}
 
 /// One row per cell: its axis values, then the chosen metrics (missing columns dropped).
 pub fn markdown(axes: &[String], rows: &[(Vec<String>, &Metrics)], metrics: &[&str]) -> String {
@@ -23,37 +12,37 @@ pub fn markdown(axes: &[String], rows: &[(Vec<String>, &Metrics)], metrics: &[&s
         .copied()
         .filter(|m| rows.iter().any(|(_, r)| r.0.iter().any(|(n, _)| n == m)))
         .collect();
-    let mut b = Builder::default();
     let mut header: Vec<String> = if axes.is_empty() {
-        vec!["cell".into()]
+        NAMED_BY.map(String::from).to_vec()
     } else {
         axes.to_vec()
     };
     header.extend(present.iter().map(|s| s.to_string()));
-    b.push_record(header);
-    for (labels, m) in rows {
-        let mut r = labels.clone();
-        r.extend(present.iter().map(|n| fmt_metric(m.get(n))));
-        b.push_record(r);
-    }
-    b.build().with(Style::markdown()).to_string()
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|(labels, m)| {
+            let mut r = labels.clone();
+            r.extend(present.iter().map(|n| fmt_metric(m.get(n))));
+            r
+        })
+        .collect();
+    markdown_table(&header, &body)
 }
 
-/// Results as summary rows (the form `summary.parquet` holds).
-pub fn summary_rows(results: &[CellResult]) -> Vec<crate::report::SummaryRow> {
+/// Results as summary rows for the pivots, named by their axes and plugins.
+pub fn summary_rows(results: &[CellResult]) -> Vec<SummaryRow> {
     results
         .iter()
-        .map(|r| crate::report::SummaryRow {
+        .map(|r| SummaryRow {
             cell: r.cell.id.clone(),
-            axes: r.cell.axes.clone(),
+            axes: r.cell.named_axes(),
             metrics: r.metrics.clone(),
         })
         .collect()
 }
 
-/// Whether the config asks for the `uq_quality` table (which needs [`super::skill`]).
+/// Whether the config asks for the `uq_quality` table (which needs `output::skill`).
 pub fn wants_uq_quality(exp: &Experiment) -> bool {
-    use crate::report::TableSpec;
     exp.tables
         .iter()
         .any(|t| matches!(t, TableSpec::Preset { preset } if preset == "uq_quality"))
@@ -61,12 +50,7 @@ pub fn wants_uq_quality(exp: &Experiment) -> bool {
 
 /// The config's `tables:` (presets and pivots) that apply to this run; `skills` feeds
 /// the `uq_quality` preset.
-pub fn extra_tables(
-    exp: &Experiment,
-    rows: &[crate::report::SummaryRow],
-    skills: &crate::report::Skills,
-) -> Vec<crate::report::Table> {
-    use crate::report::{pivot, preset, uq_quality, TableSpec};
+pub fn extra_tables(exp: &Experiment, rows: &[SummaryRow], skills: &Skills) -> Vec<Table> {
     exp.tables
         .iter()
         .filter_map(|t| match t {
@@ -77,10 +61,11 @@ pub fn extra_tables(
         .collect()
 }
 
-/// Row labels of a result: its axis values, or its id for a single-cell run.
+/// Row labels of a result: its axis values, or for a single-cell run its model,
+/// estimator and calibrator (never a bare cell id).
 fn labels(r: &CellResult) -> Vec<String> {
     if r.cell.axes.is_empty() {
-        vec![r.cell.id.clone()]
+        NAMED_BY.iter().map(|a| r.cell.plugin_label(a)).collect()
     } else {
         r.cell.axes.iter().map(|(_, v)| v.clone()).collect()
     }
@@ -187,11 +172,10 @@ pub fn league_table(exp: &Experiment, results: &[CellResult]) -> String {
 /// and inference group they share.
 pub fn dry_run(exp: &Experiment) -> String {
     let groups = exp.groups();
-    let mut b = Builder::default();
     let mut header = vec!["cell".to_string()];
     header.extend(exp.axes.iter().cloned());
     header.push("group".into());
-    b.push_record(header);
+    let mut body = Vec::new();
     for c in &exp.cells {
         let g = groups
             .iter()
@@ -200,11 +184,11 @@ pub fn dry_run(exp: &Experiment) -> String {
         let mut row = vec![c.id.clone()];
         row.extend(c.axes.iter().map(|(_, v)| v.clone()));
         row.push((g + 1).to_string());
-        b.push_record(row);
+        body.push(row);
     }
     format!(
         "{}\n{} cell(s), {} training/inference group(s)\n",
-        b.build().with(Style::markdown()),
+        markdown_table(&header, &body),
         exp.cells.len(),
         groups.len()
     )

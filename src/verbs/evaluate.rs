@@ -13,8 +13,7 @@
 //! only measure 1/k).
 use crate::error::{Error, Result};
 use crate::metrics::{self, Metrics, StepAccuracy};
-use arrow::array::{Array, Float64Array, UInt64Array};
-use arrow::datatypes::DataType;
+use crate::output::tabular;
 use cuqds_contract::{PluginError, Predictions};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -23,21 +22,18 @@ fn input(file: &Path, location: Option<String>, reason: impl Into<String>) -> Er
     PluginError::input(file.display(), location, reason).into()
 }
 
-/// A table read from CSV or Parquet: `sample_id` as u64, every other column as f64.
+/// A table read through [`crate::output::tabular`]: `sample_id` as u64, every other
+/// column as f64.
 struct Table {
+    file: tabular::Table,
     path: PathBuf,
     ids: Vec<u64>,
     columns: HashMap<String, Vec<f64>>,
-    /// CSV: `line N` of row i is `first_line + i`-th data line; Parquet: `row i+1`.
-    csv_lines: Option<Vec<usize>>,
 }
 
 impl Table {
     fn at(&self, i: usize) -> Option<String> {
-        Some(match &self.csv_lines {
-            Some(l) => format!("line {}", l[i]),
-            None => format!("row {}", i + 1),
-        })
+        Some(self.file.at(i))
     }
     fn col(&self, name: &str) -> Result<&[f64]> {
         self.columns
@@ -50,178 +46,31 @@ impl Table {
     }
 }
 
-fn is_parquet(path: &Path) -> bool {
-    path.extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("parquet") || e.eq_ignore_ascii_case("pq"))
-}
-
 /// Read the columns `wanted` (all required except those in `optional`).
 fn read_table(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table> {
-    let t = if is_parquet(path) {
-        read_parquet(path, wanted, optional)?
-    } else {
-        read_csv(path, wanted, optional)?
-    };
-    if t.len() == 0 {
+    let file = tabular::Table::read(path)?;
+    let required: Vec<&str> = wanted
+        .iter()
+        .copied()
+        .filter(|n| !optional.contains(n))
+        .collect();
+    file.require(&required)?;
+    if file.is_empty() {
         return Err(input(path, None, "the table has no rows"));
     }
-    Ok(t)
-}
-
-fn read_csv(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| input(path, None, format!("cannot read: {e}")))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let (_, header) = lines
-        .next()
-        .ok_or_else(|| input(path, Some("line 1".into()), "empty file: no header"))?;
-    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
-    let mut at: Vec<(String, usize)> = Vec::new();
-    for name in wanted {
-        match cols.iter().position(|c| c == name) {
-            Some(k) => at.push((name.to_string(), k)),
-            None if optional.contains(name) => {}
-            None => {
-                return Err(input(
-                    path,
-                    Some("line 1".into()),
-                    format!("the header lacks column `{name}` (found `{header}`)"),
-                ))
-            }
-        }
-    }
-    let id_col = at.iter().find(|(n, _)| n == "sample_id").map(|x| x.1);
-    let mut t = Table {
-        path: path.to_path_buf(),
-        ids: Vec::new(),
-        columns: at
-            .iter()
-            .filter(|(n, _)| n != "sample_id")
-            .map(|(n, _)| (n.clone(), Vec::new()))
-            .collect(),
-        csv_lines: Some(Vec::new()),
-    };
-    for (i, line) in lines {
-        let ln = i + 1;
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        if f.len() != cols.len() {
-            return Err(input(
-                path,
-                Some(format!("line {ln}")),
-                format!("expected {} fields, found {}", cols.len(), f.len()),
-            ));
-        }
-        for (name, k) in &at {
-            if Some(*k) == id_col {
-                let id = f[*k].parse::<u64>().map_err(|_| {
-                    input(
-                        path,
-                        Some(format!("line {ln}")),
-                        format!("sample_id is not a non-negative integer: `{}`", f[*k]),
-                    )
-                })?;
-                t.ids.push(id);
-            } else {
-                let v = f[*k].parse::<f64>().map_err(|_| {
-                    input(
-                        path,
-                        Some(format!("line {ln}")),
-                        format!("{name} is not a number: `{}`", f[*k]),
-                    )
-                })?;
-                t.columns.get_mut(name).expect("column").push(v);
-            }
-        }
-        t.csv_lines.as_mut().expect("csv").push(ln);
-    }
-    Ok(t)
-}
-
-/// [`read_parquet_unguarded`] with a decoder panic (malformed file) as an input error.
-fn read_parquet(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table> {
-    cuqds_contract::catch_decoder_panic(|| read_parquet_unguarded(path, wanted, optional))
-        .unwrap_or_else(|msg| {
-            Err(input(
-                path,
-                None,
-                format!("not a readable parquet file (the decoder failed: {msg})"),
-            ))
-        })
-}
-
-fn read_parquet_unguarded(path: &Path, wanted: &[&str], optional: &[&str]) -> Result<Table> {
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let f =
-        std::fs::File::open(path).map_err(|e| input(path, None, format!("cannot open: {e}")))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| input(path, None, format!("not a readable parquet file: {e}")))?;
     let mut t = Table {
         path: path.to_path_buf(),
         ids: Vec::new(),
         columns: HashMap::new(),
-        csv_lines: None,
+        file,
     };
-    let mut row0 = 0;
-    for batch in reader {
-        let batch = batch.map_err(|e| {
-            input(
-                path,
-                Some(format!("row {}", row0 + 1)),
-                format!("corrupt parquet data: {e}"),
-            )
-        })?;
-        for name in wanted {
-            let Some(col) = batch.column_by_name(name) else {
-                if optional.contains(name) {
-                    continue;
-                }
-                return Err(input(path, None, format!("missing column `{name}`")));
-            };
-            let to = if *name == "sample_id" {
-                DataType::UInt64
-            } else {
-                DataType::Float64
-            };
-            let a = arrow::compute::cast(col, &to).map_err(|e| {
-                input(
-                    path,
-                    None,
-                    format!(
-                        "column `{name}` has type {}, expected {to}: {e}",
-                        col.data_type()
-                    ),
-                )
-            })?;
-            if let Some(i) = (0..a.len()).find(|&i| a.is_null(i)) {
-                return Err(input(
-                    path,
-                    Some(format!("row {}", row0 + i + 1)),
-                    format!("`{name}` is null"),
-                ));
-            }
-            if *name == "sample_id" {
-                let a = a
-                    .as_any()
-                    .downcast_ref::<UInt64Array>()
-                    .expect("cast to UInt64");
-                t.ids.extend(a.values().iter().copied());
-            } else {
-                let a = a
-                    .as_any()
-                    .downcast_ref::<Float64Array>()
-                    .expect("cast to Float64");
-                t.columns
-                    .entry(name.to_string())
-                    .or_default()
-                    .extend(a.values().iter().copied());
-            }
+    for name in wanted.iter().filter(|n| t.file.has(n)) {
+        if *name == "sample_id" {
+            t.ids = t.file.required_u64s(name)?;
+        } else {
+            let v = t.file.required_f64s(name)?;
+            t.columns.insert(name.to_string(), v);
         }
-        row0 += batch.num_rows();
     }
     Ok(t)
 }
@@ -521,22 +370,23 @@ pub fn evaluate(
 impl Report {
     /// One row per k: minADE, minFDE, MR, brier-minFDE.
     pub fn markdown(&self) -> String {
-        use crate::output::tables::fmt_metric;
-        let mut b = tabled::builder::Builder::default();
-        b.push_record(["k", "minADE", "minFDE", "MR", "brier-minFDE"]);
-        for k in &self.ks {
-            let g = |n: &str| fmt_metric(self.metrics.get(&format!("{n}_{k}")));
-            b.push_record([
-                k.to_string(),
-                g("min_ade"),
-                g("min_fde"),
-                g("mr"),
-                g("brier_min_fde"),
-            ]);
-        }
-        b.build()
-            .with(tabled::settings::Style::markdown())
-            .to_string()
+        use crate::report::{fmt_metric, markdown_table};
+        let header = ["k", "minADE", "minFDE", "MR", "brier-minFDE"].map(String::from);
+        let rows: Vec<Vec<String>> = self
+            .ks
+            .iter()
+            .map(|k| {
+                let g = |n: &str| fmt_metric(self.metrics.get(&format!("{n}_{k}")));
+                vec![
+                    k.to_string(),
+                    g("min_ade"),
+                    g("min_fde"),
+                    g("mr"),
+                    g("brier_min_fde"),
+                ]
+            })
+            .collect();
+        markdown_table(&header, &rows)
     }
 
     pub fn json(&self) -> serde_json::Value {
@@ -640,9 +490,9 @@ mod tests {
     fn bad_predictions_are_located() {
         let h = "sample_id,mode,step,x,y\n";
         let ok2 = "2,0,0,5,5\n2,0,1,6,5\n";
-        assert!(bad("sample_id,mode,x,y\n1,0,0,1\n")
-            .contains("p.csv:line 1: the header lacks column `step`"));
-        assert!(bad(&format!("{h}1,0,0,abc,1\n")).contains("line 2: x is not a number"));
+        assert!(bad("sample_id,mode,x,y\n1,0,0,1\n").contains("p.csv:line 1: no `step` column"));
+        assert!(bad(&format!("{h}1,0,0,abc,1\n"))
+            .contains("line 2, column `x`: expected a number, found `abc`"));
         assert!(bad(&format!("{h}1,0,0,NaN,1\n")).contains("line 2: x is NaN or infinite"));
         assert!(bad(&format!("{h}1,0,0,0,1\n1,0,0,0,1\n"))
             .contains("line 3: sample 1 mode 0 has step 0 twice"));
@@ -655,9 +505,8 @@ mod tests {
             "{h}1,0,0,0,1\n1,0,1,0,2\n{ok2}9,0,0,0,0\n9,0,1,0,0\n"
         ))
         .contains("sample 9 is not in the ground truth"));
-        assert!(
-            bad(&format!("{h}-1,0,0,0,1\n")).contains("sample_id is not a non-negative integer")
-        );
+        assert!(bad(&format!("{h}-1,0,0,0,1\n"))
+            .contains("column `sample_id`: expected a non-negative integer"));
         assert!(
             bad("sample_id,mode,step,x,y,probability\n1,0,0,0,1,0.5\n1,0,1,0,2,0.6\n")
                 .contains("line 3: sample 1 mode 0: probability 0.6 differs")

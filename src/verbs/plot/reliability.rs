@@ -64,7 +64,7 @@ fn lines(dir: &Path, cells: &[&Cell]) -> Result<Vec<Line>, String> {
         if !path.exists() {
             continue;
         }
-        let cols = crate::output::read_f64_columns(&path, &["score"])?;
+        let cols = crate::output::read_f64_columns(&path, &["score"]).map_err(|e| e.to_string())?;
         let scores: Option<Vec<f64>> = cols[0].iter().copied().collect();
         // Null scores: no estimator, nothing to plot.
         if let Some(s) = scores.filter(|s| !s.is_empty()) {
