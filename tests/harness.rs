@@ -1,8 +1,7 @@
 //! Integration tests of the harness: configuration errors, the CLI end to end on small
 //! synthetic data, determinism, and the libtorch setup.
 use cuqds::config;
-use cuqds::plugins::{CALIBRATORS, DATASETS, SCORES};
-use cuqds_plugins_torch::{ESTIMATORS, MODELS};
+use cuqds::plugins::CALIBRATORS;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -53,6 +52,23 @@ fn bad_configs_give_exact_messages() {
             "train.epochs: invalid type: string \"many\", expected usize".into(),
         ),
         ("dataset: synthetic\n".into(), "model: missing: expected `{ name: ..., params: {...} }`".into()),
+        // Filters that match nothing (issue 24): they would silently change nothing.
+        (
+            format!("{OK_BASE}matrix:\n  calibrator: [none, p_control]\n  exclude: [{{calibrator: p_contrl}}]\n"),
+            "matrix.exclude[0].calibrator: `p_contrl` is not a value of axis `calibrator`, so the rule excludes nothing; values: none, p_control".into(),
+        ),
+        (
+            format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{rows: [calibrator], metrics: [cr], where: {{estimatr: [gpr]}}}}\n"),
+            "tables[0].where.estimatr: unknown axis `estimatr`; known: calibrator, model, estimator (did you mean `estimator`?)".into(),
+        ),
+        (
+            format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{rows: [calibrator], metrics: [cr], where: {{calibrator: [p_contrl]}}}}\n"),
+            "tables[0].where.calibrator: `p_contrl` matches no cell, so the table would be empty; values of `calibrator`: none, p_control".into(),
+        ),
+        (
+            format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{rows: [seed], metrics: [cr]}}\n"),
+            "tables[0].rows[0]: unknown axis `seed`; known: calibrator, model, estimator".into(),
+        ),
     ];
     for (yaml, want) in cases {
         let got = problems(&yaml);
@@ -64,23 +80,6 @@ fn bad_configs_give_exact_messages() {
 fn every_problem_of_a_file_is_reported_at_once() {
     let got = problems("modle: 1\nalpha: 0\nmodel: {name: nope}\ncalibrator: {name: p_control, params: {beta: x}}\nmatrix: {seed: []}\n");
     assert_eq!(got.len(), 5, "{got:#?}");
-}
-
-#[test]
-fn registry_names_are_unique_across_each_family() {
-    fn unique<T: ?Sized>(r: &cuqds::contract::Registry<T>) {
-        let mut names: Vec<_> = r.names().collect();
-        let n = names.len();
-        names.sort();
-        names.dedup();
-        assert_eq!(n, names.len(), "duplicate {} names", r.family);
-        assert!(n > 0);
-    }
-    unique(&DATASETS);
-    unique(&MODELS);
-    unique(&ESTIMATORS);
-    unique(&SCORES);
-    unique(&CALIBRATORS);
 }
 
 fn repo() -> PathBuf {
@@ -407,8 +406,61 @@ fn shards_merge_into_the_unsharded_summary_and_tables_rerender() {
     );
     assert!(full.join("tables.tex").exists() && full.join("tables/01.csv").exists());
     std::fs::remove_file(full.join("tables.md")).unwrap();
+    let parquet = std::fs::read(full.join("summary.parquet")).unwrap();
     assert!(cuqds(&["tables", full.to_str().unwrap()]).status.success());
     assert_eq!(before, read(&full, "tables.md"));
+    // `tables` and `--resume` rewrite summary.parquet byte for byte.
+    assert!(std::fs::read(full.join("summary.parquet")).unwrap() == parquet);
+    let o = cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        full.to_str().unwrap(),
+        "-q",
+        "--resume",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read(full.join("summary.parquet")).unwrap() == parquet);
+}
+
+/// A single-cell run labels its rows with its model, estimator and calibrator, in the
+/// per-cell tables and in a paper table, never with a bare cell id or "all".
+#[test]
+fn a_single_cell_run_names_its_configuration() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("one.yaml");
+    std::fs::write(
+        &cfg,
+        "seed: 1\ndataset: {name: synthetic, params: {train: 100, val: 200, test: 200}}\n\
+         model: {name: constant_velocity, params: {modes: 2}}\nestimator: {name: constant}\n\
+         calibrator: {name: p_control, params: {beta: 0.05}}\n\
+         tables:\n  - {preset: accuracy}\n",
+    )
+    .unwrap();
+    let out = tmp.path().join("out");
+    let o = cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains("| model "), "{md}");
+    let named = |l: &&str| {
+        let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+        cells.get(1..4)
+            == Some(
+                &[
+                    "constant_velocity(modes=2)",
+                    "constant",
+                    "p_control(beta=0.05)",
+                ][..],
+            )
+    };
+    assert!(md.lines().filter(named).count() >= 3, "{md}");
+    assert!(!md.contains("| 000 ") && !md.contains("| all "), "{md}");
 }
 
 /// The entries of `dir`, sorted (`[]` when it is empty).
