@@ -6,6 +6,8 @@
 //! * [`data`]: samples, predictions and uncertainty scales (SPEC §2);
 //! * [`traits`]: the plugin families — [`Dataset`], [`BaseModel`], [`Estimator`],
 //!   [`Score`], [`Calibrator`] (SPEC §3–§6);
+//! * [`region`]: the [`Region`] family (SPEC §4, the successor of [`Score`]) and the
+//!   sample and stream views it reads;
 //! * [`params`]: `{name, params}` specs, parameter parsing with full key paths, and the
 //!   [`Registry`] that maps YAML names to builders;
 //! * the tensor interface of gradient-trained models and jointly trained estimators
@@ -14,12 +16,14 @@
 pub mod data;
 pub mod error;
 pub mod params;
+pub mod region;
 pub mod traits;
 pub mod untrusted;
 
 pub use data::{DatasetInfo, Neighbours, Predictions, Sigmas, Splits, Trajectories, D};
 pub use error::{PluginError, PluginResult, Problem, Problems};
 pub use params::{defaults, BuildCtx, Checker, Plugin, PluginSpec, Registered, Registry};
+pub use region::{Region, SampleView, Shape, StreamView};
 pub use traits::{
     is_miss, BaseModel, Calibrator, Dataset, Estimator, OnlineEstimator, Score, Stage,
 };
