@@ -75,6 +75,32 @@ fn stream(n: usize, seed: u64) -> (Trajectories, Predictions, Sigmas) {
     (data, preds, sigma)
 }
 
+/// CPU time of this thread in seconds (Linux schedstat; wall time elsewhere): the
+/// machines this runs on are often shared, and wall time then counts the neighbours.
+fn cpu_now(t0: Instant) -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map(|ns| ns * 1e-9)
+        .unwrap_or_else(|| t0.elapsed().as_secs_f64())
+}
+
+/// CPU seconds per call of `f`: the best of three windows of at least 0.3 s each
+/// (schedstat advances at scheduler ticks, so short windows would read 0).
+fn best_of_3(mut f: impl FnMut()) -> f64 {
+    let t0 = Instant::now();
+    (0..3)
+        .map(|_| {
+            let (a, mut calls) = (cpu_now(t0), 0u32);
+            while cpu_now(t0) - a < 0.3 {
+                f();
+                calls += 1;
+            }
+            (cpu_now(t0) - a) / calls as f64
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
 fn main() {
     let n: usize = std::env::var("CUQDS_BENCH_STEPS")
         .ok()
@@ -104,7 +130,25 @@ fn main() {
             params: serde_yaml::from_str("{shape: ellipse}").unwrap(),
         },
     ));
-    println!("K = {K}, J = {J}, {n} stream steps, single-threaded, best of 3");
+    println!(
+        "K = {K}, J = {J}, {n} stream steps, single-threaded, best of 3 windows of thread CPU time"
+    );
+    // Baseline on the same machine and data: the old `score: box` on the top modes.
+    let old = cuqds_plugins::SCORES
+        .build(&PluginSpec::named("box"), &BuildCtx::standalone("score"))
+        .expect("builds");
+    let base = best_of_3(|| {
+        let mut sum = 0.0;
+        for i in 0..test.len() {
+            let s = test.sample(i);
+            sum += old.score(s.top_mode(), test.truth(i), s.sigma);
+        }
+        std::hint::black_box(sum);
+    });
+    println!(
+        "baseline: old score box {:.0} ns/step",
+        base * 1e9 / n as f64
+    );
     println!(
         "{:<24} {:>10} {:>12} {:>12} {:>14} {:>16}",
         "region", "fit ms", "score ns", "area ns", "total ns/step", "ns/future step"
@@ -115,22 +159,19 @@ fn main() {
         r.fit(&val).expect("fits");
         let fit_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut area = vec![0.0; J];
-        let (mut best_s, mut best_a) = (f64::INFINITY, f64::INFINITY);
-        for _ in 0..3 {
-            let t0 = Instant::now();
+        let best_s = best_of_3(|| {
             let mut sum = 0.0;
             for i in 0..test.len() {
                 sum += r.score(&test.sample(i), test.truth(i));
             }
-            best_s = best_s.min(t0.elapsed().as_secs_f64());
             std::hint::black_box(sum);
-            let t0 = Instant::now();
+        });
+        let best_a = best_of_3(|| {
             for i in 0..test.len() {
                 r.area(&test.sample(i), 1.5, &mut area);
                 std::hint::black_box(&area);
             }
-            best_a = best_a.min(t0.elapsed().as_secs_f64());
-        }
+        });
         let (s, a) = (best_s * 1e9 / n as f64, best_a * 1e9 / n as f64);
         println!(
             "{:<24} {:>10.1} {:>12.0} {:>12.0} {:>14.0} {:>16.1}",

@@ -2,7 +2,9 @@
 //! of |y − f(x)| / sigma_j around the top mode, so the step-j region is the square of
 //! half-width q·sigma_j and its area (2 q sigma_j)². With `horizon: flat` (the default)
 //! the score is the old `score: box` bit for bit.
-use super::common::{draw_level, fill_area, max_over, point, steps, Horizon, StepScale};
+use super::common::{
+    draw_level, fill_area, max_residual, point, write_residual, Horizon, StepScale,
+};
 use cuqds_contract::{defaults, Plugin, PluginResult, Region, SampleView, Shape, StreamView};
 use serde::{Deserialize, Serialize};
 
@@ -45,9 +47,10 @@ fn chebyshev(mode: &[f64], truth: &[f64], j: usize) -> f64 {
 }
 
 impl BoxRegion {
+    /// The step-j score of the residual (ex, ey).
     #[inline]
-    fn step(&self, s: &SampleView, truth: &[f64], j: usize) -> f64 {
-        chebyshev(s.top_mode(), truth, j) / self.scale.sigma(s, j)
+    fn step(&self, s: &SampleView, j: usize, ex: f64, ey: f64) -> f64 {
+        ex.abs().max(ey.abs()) / self.scale.sigma(s, j)
     }
 }
 
@@ -62,12 +65,12 @@ impl Region for BoxRegion {
         out
     }
     fn score(&self, s: &SampleView, truth: &[f64]) -> f64 {
-        max_over(steps(s, truth), |j| self.step(s, truth, j))
+        max_residual(s.top_mode(), truth, |j, ex, ey| self.step(s, j, ex, ey))
     }
     fn step_scores(&self, s: &SampleView, truth: &[f64], out: &mut [f64]) {
-        for (j, o) in out.iter_mut().enumerate() {
-            *o = self.step(s, truth, j);
-        }
+        write_residual(s.top_mode(), truth, out, |j, ex, ey| {
+            self.step(s, j, ex, ey)
+        });
     }
     fn area(&self, s: &SampleView, q: f64, out: &mut [f64]) {
         fill_area(q, out, |q, j| (2.0 * q * self.scale.sigma(s, j)).powi(2));

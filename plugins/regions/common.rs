@@ -113,21 +113,37 @@ impl StepScale {
     }
 }
 
-/// max(0, f(0), …, f(n − 1)) folded left to right: the max-type score over the steps
-/// (the order and the start at 0 keep the old `score` plugins' results bit for bit).
+/// max(0, f(0, e_0), …) over the steps of the residual e_j = truth_j − mode_j, folded
+/// left to right (the order and the start at 0 keep the old `score` plugins' results
+/// bit for bit). `f(j, e_x, e_y)` is the step score.
 #[inline]
-pub fn max_over(n: usize, f: impl Fn(usize) -> f64) -> f64 {
+pub fn max_residual(mode: &[f64], truth: &[f64], f: impl Fn(usize, f64, f64) -> f64) -> f64 {
     let mut s = 0.0f64;
-    for j in 0..n {
-        s = s.max(f(j));
+    for (j, (p, t)) in mode.chunks_exact(2).zip(truth.chunks_exact(2)).enumerate() {
+        s = s.max(f(j, t[0] - p[0], t[1] - p[1]));
     }
     s
 }
 
-/// J of a sample scored against `truth` (the shorter of the two, never out of bounds).
+/// `out[j] = f(j, e_x, e_y)` for the residual of every step.
 #[inline]
-pub fn steps(s: &SampleView, truth: &[f64]) -> usize {
-    (s.top_mode().len().min(truth.len())) / 2
+pub fn write_residual(
+    mode: &[f64],
+    truth: &[f64],
+    out: &mut [f64],
+    f: impl Fn(usize, f64, f64) -> f64,
+) {
+    let steps = mode.chunks_exact(2).zip(truth.chunks_exact(2));
+    for (j, ((p, t), o)) in steps.zip(out.iter_mut()).enumerate() {
+        *o = f(j, t[0] - p[0], t[1] - p[1]);
+    }
+}
+
+/// The Euclidean norm without `hypot`'s overflow care (several times faster; residuals
+/// over sigma never approach 1e154). The old `tube`/`final` keep `hypot` bit for bit.
+#[inline]
+pub fn norm(x: f64, y: f64) -> f64 {
+    (x * x + y * y).sqrt()
 }
 
 /// Point j of a `J × 2` trajectory.

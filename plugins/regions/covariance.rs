@@ -13,7 +13,7 @@
 //! option's business (flat: one size for all steps; fitted: s_j = the RMS of the
 //! Mahalanobis norm, which with det S_j = 1 gives the same regions as the unnormalised
 //! second moment would).
-use super::common::{heading, to_frame, Keys};
+use super::common::{heading, norm, to_frame, Keys};
 use cuqds_contract::{PluginResult, StreamView};
 
 /// The shape P_j (det 1) of one step through its Cholesky factor P = L Lᵀ.
@@ -47,7 +47,7 @@ impl StepShape {
         let b = (1.0 - lam) * m[1];
         let c = (1.0 - lam) * m[2] + lam * half_tr + floor;
         let det = a * c - b * b;
-        if !(det > 0.0) {
+        if det.is_nan() || det <= 0.0 {
             return Self::ROUND;
         }
         let k = 1.0 / det.sqrt();
@@ -69,7 +69,7 @@ impl StepShape {
     #[inline]
     pub fn norm(&self, z0: f64, z1: f64) -> f64 {
         let (w0, w1) = self.whiten(z0, z1);
-        w0.hypot(w1)
+        norm(w0, w1)
     }
 
     /// sqrt(det P) (1 up to rounding; kept so that the area formula reads as SPEC §4).
@@ -133,23 +133,20 @@ pub fn fit_shapes(
         .collect())
 }
 
-/// The whitened per-step error of mode `mode` at step j: ‖L_j⁻¹ Rᵀ (y_j − f_j)‖ / sigma_j
-/// (before the horizon profile).
+/// The whitened error ‖L⁻¹ Rᵀ e‖ / sigma of a world-frame residual e = (ex, ey).
 #[inline]
-pub fn mahalanobis(
-    shape: &StepShape,
-    frame: (f64, f64),
-    mode: &[f64],
-    truth: &[f64],
-    j: usize,
-    sigma: f64,
-) -> f64 {
-    let (z0, z1) = to_frame(
-        frame,
+pub fn mahalanobis(shape: &StepShape, frame: (f64, f64), ex: f64, ey: f64, sigma: f64) -> f64 {
+    let (z0, z1) = to_frame(frame, ex, ey);
+    shape.norm(z0, z1) / sigma
+}
+
+/// The residual truth_j − mode_j of step j.
+#[inline]
+pub fn residual(mode: &[f64], truth: &[f64], j: usize) -> (f64, f64) {
+    (
         truth[2 * j] - mode[2 * j],
         truth[2 * j + 1] - mode[2 * j + 1],
-    );
-    shape.norm(z0, z1) / sigma
+    )
 }
 
 /// The shape of step j (a disc past the fitted horizon, which the harness never asks).

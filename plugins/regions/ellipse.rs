@@ -8,8 +8,12 @@
 //! S_j is normalised to det 1 (orientation and aspect ratio), so `horizon` carries the
 //! size: `fitted` (the default) fits s_j as the RMS Mahalanobis norm of step j, `flat`
 //! gives every step the same size.
-use super::common::{draw_level, fill_area, heading, max_over, point, steps, Horizon, StepScale};
-use super::covariance::{self, ellipse_shape, fit_shapes, mahalanobis, shape_at, StepShape};
+use super::common::{
+    draw_level, fill_area, heading, max_residual, point, write_residual, Horizon, StepScale,
+};
+use super::covariance::{
+    self, ellipse_shape, fit_shapes, mahalanobis, residual, shape_at, StepShape,
+};
 use cuqds_contract::{defaults, Plugin, PluginResult, Region, SampleView, Shape, StreamView};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
@@ -62,16 +66,9 @@ pub struct Ellipse {
 
 impl Ellipse {
     #[inline]
-    fn step(&self, s: &SampleView, frame: (f64, f64), truth: &[f64], j: usize) -> f64 {
+    fn step(&self, s: &SampleView, frame: (f64, f64), j: usize, ex: f64, ey: f64) -> f64 {
         let sigma = self.scale.sigma(s, j);
-        mahalanobis(
-            shape_at(&self.shapes, j),
-            frame,
-            s.top_mode(),
-            truth,
-            j,
-            sigma,
-        )
+        mahalanobis(shape_at(&self.shapes, j), frame, ex, ey, sigma)
     }
 }
 
@@ -81,8 +78,8 @@ impl Region for Ellipse {
         self.shapes = fit_shapes(val, keys, keys.name(), self.shrinkage, self.speed_floor)?;
         let (shapes, floor) = (&self.shapes, self.speed_floor);
         self.scale.fit(val, |s, truth, j| {
-            let frame = heading(s, floor);
-            mahalanobis(shape_at(shapes, j), frame, s.top_mode(), truth, j, 1.0)
+            let (ex, ey) = residual(s.top_mode(), truth, j);
+            mahalanobis(shape_at(shapes, j), heading(s, floor), ex, ey, 1.0)
         })
     }
     fn fit_report(&self) -> Vec<(String, f64)> {
@@ -93,13 +90,15 @@ impl Region for Ellipse {
     }
     fn score(&self, s: &SampleView, truth: &[f64]) -> f64 {
         let frame = heading(s, self.speed_floor);
-        max_over(steps(s, truth), |j| self.step(s, frame, truth, j))
+        max_residual(s.top_mode(), truth, |j, ex, ey| {
+            self.step(s, frame, j, ex, ey)
+        })
     }
     fn step_scores(&self, s: &SampleView, truth: &[f64], out: &mut [f64]) {
         let frame = heading(s, self.speed_floor);
-        for (j, o) in out.iter_mut().enumerate() {
-            *o = self.step(s, frame, truth, j);
-        }
+        write_residual(s.top_mode(), truth, out, |j, ex, ey| {
+            self.step(s, frame, j, ex, ey)
+        });
     }
     fn area(&self, s: &SampleView, q: f64, out: &mut [f64]) {
         fill_area(q, out, |q, j| {

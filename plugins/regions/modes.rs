@@ -16,13 +16,16 @@
 //! * Area: the exact area of that union, overlaps counted once (`union.rs`: Green's
 //!   theorem on the uncovered arcs; ellipses whitened to discs first).
 use super::common::{
-    displacement, draw_level, fill_area, heading, max_over, point, steps, to_frame, Horizon,
+    displacement, draw_level, fill_area, heading, max_residual, norm, point, to_frame, Horizon,
     StepScale,
 };
-use super::covariance::{self, ellipse_shape, fit_shapes, mahalanobis, shape_at, StepShape};
+use super::covariance::{
+    self, ellipse_shape, fit_shapes, mahalanobis, residual, shape_at, StepShape,
+};
 use super::union::{union_area, UnionScratch};
 use cuqds_contract::{defaults, Plugin, PluginResult, Region, SampleView, Shape, StreamView};
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 
 pub const PLUGIN: Plugin<dyn Region> = Plugin {
     summary: "union over the kept modes (top m, or mass p) of per-mode tubes or ellipses",
@@ -112,6 +115,11 @@ pub struct Modes {
     shapes: Vec<StepShape>,
 }
 
+thread_local! {
+    /// Scratch space of the union areas, reused by the samples a thread scores.
+    static SCRATCH: RefCell<(UnionScratch, Vec<[f64; 2]>)> = RefCell::default();
+}
+
 /// The modes kept by `keep`, most probable first (stable: ties keep the earlier mode).
 fn kept(keep: Keep, probs: &[f64]) -> Vec<usize> {
     let k = probs.len();
@@ -148,21 +156,36 @@ fn kept(keep: Keep, probs: &[f64]) -> Vec<usize> {
 impl Modes {
     /// Mode `mode`'s step-j score (sigma_j includes the profile).
     #[inline]
-    fn step(
+    fn step(&self, s: &SampleView, frame: (f64, f64), j: usize, ex: f64, ey: f64) -> f64 {
+        let sigma = self.scale.sigma(s, j);
+        match self.shape {
+            ModeShape::Tube => norm(ex, ey) / sigma,
+            ModeShape::Ellipse => mahalanobis(shape_at(&self.shapes, j), frame, ex, ey, sigma),
+        }
+    }
+    /// The union area of every step at q into `out` (scratch space from the caller).
+    #[allow(clippy::too_many_arguments)]
+    fn union_areas(
         &self,
         s: &SampleView,
         frame: (f64, f64),
-        mode: &[f64],
-        truth: &[f64],
-        j: usize,
-    ) -> f64 {
-        let sigma = self.scale.sigma(s, j);
-        match self.shape {
-            ModeShape::Tube => displacement(mode, truth, j) / sigma,
-            ModeShape::Ellipse => {
-                mahalanobis(shape_at(&self.shapes, j), frame, mode, truth, j, sigma)
+        keep: &[usize],
+        q: f64,
+        out: &mut [f64],
+        scratch: &mut UnionScratch,
+        centres: &mut Vec<[f64; 2]>,
+    ) {
+        fill_area(q, out, |q, j| {
+            let sigma = self.scale.sigma(s, j);
+            centres.clear();
+            let mut unit_area = 0.0;
+            for &k in keep {
+                let (c, a) = self.unit(frame, point(s.mode(k), j), j, sigma);
+                centres.push(c);
+                unit_area = a;
             }
-        }
+            union_area(centres, q, scratch) * unit_area
+        });
     }
     /// Point c in the units where every step-j region is a disc of radius q, and the
     /// area of one such unit in m².
@@ -200,8 +223,8 @@ impl Region for Modes {
         self.scale.fit(val, |s, truth, j| match shape {
             ModeShape::Tube => displacement(s.top_mode(), truth, j),
             ModeShape::Ellipse => {
-                let frame = heading(s, floor);
-                mahalanobis(shape_at(shapes, j), frame, s.top_mode(), truth, j, 1.0)
+                let (ex, ey) = residual(s.top_mode(), truth, j);
+                mahalanobis(shape_at(shapes, j), heading(s, floor), ex, ey, 1.0)
             }
         })
     }
@@ -213,37 +236,27 @@ impl Region for Modes {
     }
     fn score(&self, s: &SampleView, truth: &[f64]) -> f64 {
         let frame = heading(s, self.speed_floor);
-        let n = steps(s, truth);
         kept(self.keep, s.probs)
             .iter()
-            .map(|&k| max_over(n, |j| self.step(s, frame, s.mode(k), truth, j)))
+            .map(|&k| max_residual(s.mode(k), truth, |j, ex, ey| self.step(s, frame, j, ex, ey)))
             .fold(f64::INFINITY, f64::min)
     }
     fn step_scores(&self, s: &SampleView, truth: &[f64], out: &mut [f64]) {
         let frame = heading(s, self.speed_floor);
-        let keep = kept(self.keep, s.probs);
-        for (j, o) in out.iter_mut().enumerate() {
-            *o = keep
-                .iter()
-                .map(|&k| self.step(s, frame, s.mode(k), truth, j))
-                .fold(f64::INFINITY, f64::min);
+        out.fill(f64::INFINITY);
+        for k in kept(self.keep, s.probs) {
+            let steps = s.mode(k).chunks_exact(2).zip(truth.chunks_exact(2));
+            for (j, ((p, t), o)) in steps.zip(out.iter_mut()).enumerate() {
+                *o = o.min(self.step(s, frame, j, t[0] - p[0], t[1] - p[1]));
+            }
         }
     }
     fn area(&self, s: &SampleView, q: f64, out: &mut [f64]) {
         let frame = heading(s, self.speed_floor);
         let keep = kept(self.keep, s.probs);
-        let mut scratch = UnionScratch::default();
-        let mut centres = Vec::with_capacity(keep.len());
-        fill_area(q, out, |q, j| {
-            let sigma = self.scale.sigma(s, j);
-            centres.clear();
-            let mut unit_area = 0.0;
-            for &k in &keep {
-                let (c, a) = self.unit(frame, point(s.mode(k), j), j, sigma);
-                centres.push(c);
-                unit_area = a;
-            }
-            union_area(&centres, q, &mut scratch) * unit_area
+        SCRATCH.with(|cell| {
+            let (scratch, centres) = &mut *cell.borrow_mut();
+            self.union_areas(s, frame, &keep, q, out, scratch, centres);
         });
     }
     fn shapes(&self, s: &SampleView, q: f64, j: usize, out: &mut Vec<Shape>) {
@@ -298,8 +311,9 @@ mod tests {
             let (m, t) = (fitted("modes", params), fitted(single, sp));
             for i in 0..v.len() {
                 let s = v.sample(i);
+                // `modes` uses sqrt(x² + y²), `tube` keeps the old score's hypot.
                 let (x, y) = (m.score(&s, v.truth(i)), t.score(&s, v.truth(i)));
-                assert_eq!(x.to_bits(), y.to_bits(), "{params}");
+                assert!((x - y).abs() <= 1e-14 * y, "{params}: {x} vs {y}");
                 m.area(&s, 1.7, &mut a);
                 t.area(&s, 1.7, &mut b);
                 for (x, y) in a.iter().zip(&b) {

@@ -3,7 +3,7 @@
 //! π (q sigma_j)². With `horizon: flat` (the default) the score is the old
 //! `score: tube` bit for bit.
 use super::common::{
-    displacement, draw_level, fill_area, max_over, point, steps, Horizon, StepScale,
+    displacement, draw_level, fill_area, max_residual, point, write_residual, Horizon, StepScale,
 };
 use cuqds_contract::{defaults, Plugin, PluginResult, Region, SampleView, Shape, StreamView};
 use serde::{Deserialize, Serialize};
@@ -40,9 +40,10 @@ pub struct Tube {
 }
 
 impl Tube {
+    /// The step-j score of the residual (ex, ey) (`hypot`, as the old `tube`).
     #[inline]
-    fn step(&self, s: &SampleView, truth: &[f64], j: usize) -> f64 {
-        displacement(s.top_mode(), truth, j) / self.scale.sigma(s, j)
+    fn step(&self, s: &SampleView, j: usize, ex: f64, ey: f64) -> f64 {
+        ex.hypot(ey) / self.scale.sigma(s, j)
     }
 }
 
@@ -57,12 +58,12 @@ impl Region for Tube {
         out
     }
     fn score(&self, s: &SampleView, truth: &[f64]) -> f64 {
-        max_over(steps(s, truth), |j| self.step(s, truth, j))
+        max_residual(s.top_mode(), truth, |j, ex, ey| self.step(s, j, ex, ey))
     }
     fn step_scores(&self, s: &SampleView, truth: &[f64], out: &mut [f64]) {
-        for (j, o) in out.iter_mut().enumerate() {
-            *o = self.step(s, truth, j);
-        }
+        write_residual(s.top_mode(), truth, out, |j, ex, ey| {
+            self.step(s, j, ex, ey)
+        });
     }
     fn area(&self, s: &SampleView, q: f64, out: &mut [f64]) {
         fill_area(q, out, |q, j| PI * (q * self.scale.sigma(s, j)).powi(2));

@@ -19,8 +19,8 @@
 //! `horizon` (default `fitted`) sets the profile s_j inside sigma_j before the weights
 //! are fitted; the weights could absorb it, so it only changes the start of the search.
 use super::common::{
-    conformal_quantile, displacement, draw_level, fill_area, max_over, point, steps, Horizon,
-    StepScale,
+    conformal_quantile, displacement, draw_level, fill_area, max_residual, norm, point,
+    write_residual, Horizon, StepScale,
 };
 use cuqds_contract::{defaults, Plugin, PluginResult, Region, SampleView, Shape, StreamView};
 use serde::{Deserialize, Serialize};
@@ -66,8 +66,8 @@ impl Weighted {
         self.w.get(j).copied().unwrap_or(1.0)
     }
     #[inline]
-    fn step(&self, s: &SampleView, truth: &[f64], j: usize) -> f64 {
-        self.weight(j) * displacement(s.top_mode(), truth, j) / self.scale.sigma(s, j)
+    fn step(&self, s: &SampleView, j: usize, ex: f64, ey: f64) -> f64 {
+        self.weight(j) * norm(ex, ey) / self.scale.sigma(s, j)
     }
     /// Radius of the step-j disc at q.
     #[inline]
@@ -95,12 +95,12 @@ impl Region for Weighted {
         out
     }
     fn score(&self, s: &SampleView, truth: &[f64]) -> f64 {
-        max_over(steps(s, truth), |j| self.step(s, truth, j))
+        max_residual(s.top_mode(), truth, |j, ex, ey| self.step(s, j, ex, ey))
     }
     fn step_scores(&self, s: &SampleView, truth: &[f64], out: &mut [f64]) {
-        for (j, o) in out.iter_mut().enumerate() {
-            *o = self.step(s, truth, j);
-        }
+        write_residual(s.top_mode(), truth, out, |j, ex, ey| {
+            self.step(s, j, ex, ey)
+        });
     }
     fn area(&self, s: &SampleView, q: f64, out: &mut [f64]) {
         fill_area(q, out, |q, j| PI * self.radius(s, q, j).powi(2));
@@ -115,6 +115,18 @@ impl Region for Weighted {
             });
         }
     }
+}
+
+/// max over k != skip of w_k r_k (and 0).
+#[inline]
+fn weighted_max(row: &[f64], w: &[f64], skip: usize) -> f64 {
+    let mut m = 0.0f64;
+    for (k, (r, w)) in row.iter().zip(w).enumerate() {
+        if k != skip {
+            m = m.max(w * r);
+        }
+    }
+    m
 }
 
 /// The weight problem on the validation stream: r (`n × J`) and m_j.
@@ -158,7 +170,7 @@ impl Problem {
         out.extend(
             self.r
                 .chunks_exact(self.j_len)
-                .map(|row| max_over(self.j_len, |j| w[j] * row[j])),
+                .map(|row| weighted_max(row, w, usize::MAX)),
         );
     }
 
@@ -240,7 +252,7 @@ impl Problem {
         let others: Vec<f64> = self
             .r
             .chunks_exact(j_len)
-            .map(|row| max_over(j_len, |k| if k == j { 0.0 } else { w[k] * row[k] }))
+            .map(|row| weighted_max(row, w, j))
             .collect();
         let mut trial = w.to_vec();
         let mut eval = |wj: f64| {
