@@ -149,6 +149,7 @@ fn main() {
         "baseline: old score box {:.0} ns/step",
         base * 1e9 / n as f64
     );
+    union_alone();
     println!(
         "{:<24} {:>10} {:>12} {:>12} {:>14} {:>16}",
         "region", "fit ms", "score ns", "area ns", "total ns/step", "ns/future step"
@@ -182,5 +183,29 @@ fn main() {
             s + a,
             (s + a) / J as f64
         );
+    }
+}
+
+/// The union area alone, on six equal discs at the spacings of a mode fan (every pair
+/// overlapping, the worst case) and on six disjoint ones.
+fn union_alone() {
+    use cuqds_plugins::regions::union::{union_area, UnionScratch};
+    let fan: Vec<[f64; 2]> = (0..6)
+        .map(|k| {
+            let a = (k as f64 - 2.5) * 0.15;
+            [10.0 * a.cos(), 10.0 * a.sin()]
+        })
+        .collect();
+    let apart: Vec<[f64; 2]> = (0..6).map(|k| [5.0 * k as f64, 0.0]).collect();
+    let mut scratch = UnionScratch::default();
+    for (name, c, r) in [("overlapping fan", &fan, 2.0), ("disjoint", &apart, 1.0)] {
+        let t = best_of_3(|| {
+            let mut sum = 0.0;
+            for i in 0..1000 {
+                sum += union_area(c, r + 1e-6 * i as f64, &mut scratch);
+            }
+            std::hint::black_box(sum);
+        });
+        println!("union of 6 discs, {name}: {:.0} ns", t * 1e9 / 1000.0);
     }
 }

@@ -175,12 +175,14 @@ impl Modes {
         scratch: &mut UnionScratch,
         centres: &mut Vec<[f64; 2]>,
     ) {
+        let m = s.pred_len() * 2;
         fill_area(q, out, |q, j| {
             let sigma = self.scale.sigma(s, j);
             centres.clear();
             let mut unit_area = 0.0;
             for &k in keep {
-                let (c, a) = self.unit(frame, point(s.mode(k), j), j, sigma);
+                let c = [s.modes[k * m + 2 * j], s.modes[k * m + 2 * j + 1]];
+                let (c, a) = self.unit(frame, c, j, sigma);
                 centres.push(c);
                 unit_area = a;
             }

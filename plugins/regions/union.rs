@@ -36,20 +36,22 @@ pub struct UnionScratch {
     pairs: Vec<(usize, usize, [f64; 2], [f64; 2])>,
 }
 
-/// A monotone stand-in for the angle of a unit vector, in [0, 4): 0, 1, 2, 3 at 0, π/2,
-/// π, 3π/2. A key difference below 2 means an angle difference below π.
+/// A monotone stand-in for the angle of a *unit* vector, in [0, 4): the quadrant plus
+/// a coordinate that grows with the angle inside it (sin, −cos, −sin, cos), so 0, 1, 2,
+/// 3 at 0, π/2, π, 3π/2 and no division. A key difference below 2 means an angle
+/// difference below π.
 #[inline]
 fn pseudo_angle(x: f64, y: f64) -> f64 {
     if y >= 0.0 {
         if x >= 0.0 {
-            y / (x + y)
+            y
         } else {
-            1.0 - x / (y - x)
+            1.0 - x
         }
     } else if x < 0.0 {
-        2.0 - y / (-x - y)
+        2.0 - y
     } else {
-        3.0 + x / (x - y)
+        3.0 + x
     }
 }
 
@@ -112,6 +114,7 @@ pub fn union_area(centres: &[[f64; 2]], r: f64, scratch: &mut UnionScratch) -> f
     // arc of k covered by i is its point reflection (−start .. −end: a half turn).
     scratch.pairs.clear();
     let four_r2 = 4.0 * r * r;
+    let half_inv_r = 0.5 / r;
     for i in 0..n {
         for k in i + 1..n {
             let (ci, ck) = (scratch.centres[i], scratch.centres[k]);
@@ -121,8 +124,9 @@ pub fn union_area(centres: &[[f64; 2]], r: f64, scratch: &mut UnionScratch) -> f
                 continue;
             }
             let d = d2.sqrt();
-            let (ux, uy) = (dx / d, dy / d);
-            let ca = d / (2.0 * r);
+            let inv = 1.0 / d;
+            let (ux, uy) = (dx * inv, dy * inv);
+            let ca = d * half_inv_r;
             let sa = (1.0 - ca * ca).max(0.0).sqrt();
             let start = [ux * ca + uy * sa, uy * ca - ux * sa];
             let end = [ux * ca - uy * sa, uy * ca + ux * sa];
