@@ -15,7 +15,7 @@
 //!
 //! Speed: the arcs are found without trigonometry — the ends of the arc of circle i
 //! covered by circle k are the unit vectors u rotated by ±α with cos α = d/2r — and
-//! sorted by a pseudo-angle (a monotone, division-only stand-in for atan2). Only each
+//! sorted by a pseudo-angle (a monotone, division-free stand-in for atan2). Only each
 //! uncovered arc needs one atan2, for its length.
 use std::f64::consts::PI;
 
