@@ -101,6 +101,22 @@ fn best_of_3(mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// Every registered region with its defaults, and `modes` with ellipses.
+fn configs() -> Vec<(String, PluginSpec)> {
+    let mut configs: Vec<(String, PluginSpec)> = REGIONS
+        .names()
+        .map(|name| (name.to_string(), PluginSpec::named(name)))
+        .collect();
+    configs.push((
+        "modes {shape: ellipse}".into(),
+        PluginSpec {
+            name: "modes".into(),
+            params: serde_yaml::from_str("{shape: ellipse}").unwrap(),
+        },
+    ));
+    configs
+}
+
 fn main() {
     let n: usize = std::env::var("CUQDS_BENCH_STEPS")
         .ok()
@@ -119,17 +135,7 @@ fn main() {
         sigma: &ts,
     };
     let ctx = BuildCtx::standalone("region");
-    let mut configs: Vec<(String, PluginSpec)> = REGIONS
-        .names()
-        .map(|name| (name.to_string(), PluginSpec::named(name)))
-        .collect();
-    configs.push((
-        "modes {shape: ellipse}".into(),
-        PluginSpec {
-            name: "modes".into(),
-            params: serde_yaml::from_str("{shape: ellipse}").unwrap(),
-        },
-    ));
+    let configs = configs();
     println!(
         "K = {K}, J = {J}, {n} stream steps, single-threaded, best of 3 windows of thread CPU time"
     );
