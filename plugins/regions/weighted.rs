@@ -117,16 +117,54 @@ impl Region for Weighted {
     }
 }
 
-/// max over k != skip of w_k r_k (and 0).
+/// max_k w_k r_k (and 0) of a row.
 #[inline]
-fn weighted_max(row: &[f64], w: &[f64], skip: usize) -> f64 {
-    let mut m = 0.0f64;
-    for (k, (r, w)) in row.iter().zip(w).enumerate() {
-        if k != skip {
-            m = m.max(w * r);
+fn weighted_max(row: &[f64], w: &[f64]) -> f64 {
+    row.iter().zip(w).fold(0.0f64, |m, (r, w)| m.max(w * r))
+}
+
+/// Each sample's largest and second-largest w_k r_ik (from 0) and the step of the
+/// largest, so that the max over the other steps of one coordinate is O(1) per sample
+/// (recomputed only when a weight changes).
+struct Top2 {
+    first: Vec<f64>,
+    arg: Vec<usize>,
+    second: Vec<f64>,
+}
+
+impl Top2 {
+    fn of(r: &[f64], j_len: usize, w: &[f64]) -> Self {
+        let n = r.len() / j_len.max(1);
+        let mut t = Top2 {
+            first: Vec::with_capacity(n),
+            arg: Vec::with_capacity(n),
+            second: Vec::with_capacity(n),
+        };
+        for row in r.chunks_exact(j_len) {
+            let (mut a, mut at, mut b) = (0.0f64, usize::MAX, 0.0f64);
+            for (k, (x, w)) in row.iter().zip(w).enumerate() {
+                let v = w * x;
+                if v > a {
+                    (b, a, at) = (a, v, k);
+                } else if v > b {
+                    b = v;
+                }
+            }
+            t.first.push(a);
+            t.arg.push(at);
+            t.second.push(b);
+        }
+        t
+    }
+    /// max over k != j of w_k r_ik (and 0).
+    #[inline]
+    fn without(&self, i: usize, j: usize) -> f64 {
+        if self.arg[i] == j {
+            self.second[i]
+        } else {
+            self.first[i]
         }
     }
-    m
 }
 
 /// The weight problem on the validation stream: r (`n × J`) and m_j.
@@ -170,7 +208,7 @@ impl Problem {
         out.extend(
             self.r
                 .chunks_exact(self.j_len)
-                .map(|row| weighted_max(row, w, usize::MAX)),
+                .map(|row| weighted_max(row, w)),
         );
     }
 
@@ -215,14 +253,16 @@ impl Problem {
             (uniform, fu)
         };
         let mut delta = 0.5f64;
+        let mut top = Top2::of(&self.r, j_len, &w);
         for _ in 0..60 {
             let mut improved = false;
             for j in 0..j_len {
-                let (wj, f) = self.line_search(&w, j, best, delta, alpha, &mut buf);
+                let (wj, f) = self.line_search(&top, &w, j, best, delta, alpha, &mut buf);
                 if f < best {
                     w[j] = wj;
                     best = f;
                     improved = true;
+                    top = Top2::of(&self.r, j_len, &w);
                 }
             }
             if !improved {
@@ -239,8 +279,10 @@ impl Problem {
 
     /// The best w_j among w_j·e^{±kδ} (k = 1, 2, … while F keeps dropping), with the
     /// other weights fixed: each sample's max over the other steps is computed once.
+    #[allow(clippy::too_many_arguments)]
     fn line_search(
         &self,
+        top: &Top2,
         w: &[f64],
         j: usize,
         f0: f64,
@@ -249,11 +291,7 @@ impl Problem {
         buf: &mut Vec<f64>,
     ) -> (f64, f64) {
         let j_len = self.j_len;
-        let others: Vec<f64> = self
-            .r
-            .chunks_exact(j_len)
-            .map(|row| weighted_max(row, w, j))
-            .collect();
+        let others: Vec<f64> = (0..top.first.len()).map(|i| top.without(i, j)).collect();
         let mut trial = w.to_vec();
         let mut eval = |wj: f64| {
             trial[j] = wj;
