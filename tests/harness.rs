@@ -20,7 +20,7 @@ fn bad_configs_give_exact_messages() {
     let cases: Vec<(String, String)> = vec![
         (
             format!("{OK_BASE}modle: {{name: constant_velocity}}\n"),
-            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, score, calibrator, train, metrics, output, tables, matrix (did you mean `model`?)".into(),
+            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, region, calibrator, train, metrics, output, tables, matrix, score (did you mean `model`?)".into(),
         ),
         (
             format!("{OK_BASE}calibrator: {{name: p_contrl}}\n"),
@@ -52,6 +52,14 @@ fn bad_configs_give_exact_messages() {
             "train.epochs: invalid type: string \"many\", expected usize".into(),
         ),
         ("dataset: synthetic\n".into(), "model: missing: expected `{ name: ..., params: {...} }`".into()),
+        (
+            format!("{OK_BASE}score: box\nregion: tube\n"),
+            "score: `score` is the old name of `region`: give one of them, not both".into(),
+        ),
+        (
+            format!("{OK_BASE}region: {{name: modes, params: {{m: 2, p: 0.5}}}}\n"),
+            "region.params.p: give either m (the top m modes) or p (the modes holding mass p), not both".into(),
+        ),
         // Filters that match nothing (issue 24): they would silently change nothing.
         (
             format!("{OK_BASE}matrix:\n  calibrator: [none, p_control]\n  exclude: [{{calibrator: p_contrl}}]\n"),
@@ -74,6 +82,32 @@ fn bad_configs_give_exact_messages() {
         let got = problems(&yaml);
         assert_eq!(got, vec![want.clone()], "config:\n{yaml}");
     }
+}
+
+/// `score:` is read as `region:`, and the run is told so.
+#[test]
+fn score_is_the_old_name_of_region() {
+    let e = config::parse_with(
+        &format!("{OK_BASE}score: tube\n"),
+        "t",
+        Path::new("."),
+        cuqds_engine::families(),
+    )
+    .unwrap();
+    assert_eq!(e.cells[0].config.region.name, "tube");
+    assert!(
+        e.notices[0].contains("`score` is the old name of `region`"),
+        "{:?}",
+        e.notices
+    );
+    let e = config::parse_with(
+        &format!("{OK_BASE}region: tube\n"),
+        "t",
+        Path::new("."),
+        cuqds_engine::families(),
+    )
+    .unwrap();
+    assert!(e.notices.is_empty());
 }
 
 #[test]

@@ -8,13 +8,13 @@ pub fn exec(backend: &dyn Backend) -> Result<()> {
     Ok(())
 }
 
-/// Datasets, then the backend's models and estimators, then scores and calibrators.
+/// Datasets, then the backend's models and estimators, then regions and calibrators.
 pub fn listing(backend: &dyn Backend) -> String {
     use crate::plugins::*;
     let mut out = String::new();
     family(&mut out, &DATASETS);
     out.push_str(&backend.plugin_listing());
-    family(&mut out, &SCORES);
+    family(&mut out, &REGIONS);
     family(&mut out, &CALIBRATORS);
     out
 }

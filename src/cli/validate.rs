@@ -14,7 +14,12 @@ pub fn exec(a: Args, backend: &dyn Backend) -> Result<()> {
     let mut failed = 0;
     for p in &a.configs {
         match config::load_with(p, backend.families()) {
-            Ok(e) => println!("{}: ok ({} cell(s))", p.display(), e.cells.len()),
+            Ok(e) => {
+                println!("{}: ok ({} cell(s))", p.display(), e.cells.len());
+                for n in &e.notices {
+                    eprintln!("{}: note: {n}", p.display());
+                }
+            }
             Err(e) => {
                 failed += 1;
                 eprintln!("{e}");

@@ -7,7 +7,7 @@ use super::TrainConfig;
 use super::{Built, CheckFn, Erased, Families};
 use cuqds_contract::params::from_value;
 use cuqds_contract::{BuildCtx, PluginSpec, Problems};
-use cuqds_plugins::{CALIBRATORS, DATASETS, SCORES};
+use cuqds_plugins::{CALIBRATORS, DATASETS, REGIONS};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_yaml::{Mapping, Value};
@@ -63,7 +63,9 @@ pub struct CellConfig {
     pub dataset: PluginSpec,
     pub model: PluginSpec,
     pub estimator: PluginSpec,
-    pub score: PluginSpec,
+    /// The prediction region (SPEC §4); `score` is its old name, still read.
+    #[serde(alias = "score")]
+    pub region: PluginSpec,
     pub calibrator: PluginSpec,
     pub train: TrainConfig,
     pub metrics: MetricsConfig,
@@ -109,9 +111,9 @@ fn plugins(families: Families) -> [(&'static str, Option<&'static str>, Option<C
         ("model", None, families.model),
         ("estimator", Some("constant"), families.estimator),
         (
-            "score",
+            "region",
             Some("box"),
-            Some(|s, c| SCORES.build(s, c).map(|p| Box::new(p) as Erased)),
+            Some(|s, c| REGIONS.build(s, c).map(|p| Box::new(p) as Erased)),
         ),
         (
             "calibrator",
@@ -130,6 +132,7 @@ pub(super) fn check_cell(
 ) -> Result<CellConfig, Problems> {
     let table = plugins(families);
     let mut problems = Problems::default();
+    let doc = &region_alias(doc, &mut problems);
     let seed = seed(doc, &mut problems);
     let alpha = alpha(doc, &mut problems);
     let specs = table.map(|(key, default, _)| plugin_spec(doc, key, default, &mut problems));
@@ -164,7 +167,7 @@ pub(super) fn check_cell(
         );
     }
     match specs {
-        [Some(dataset), Some(model), Some(estimator), Some(score), Some(calibrator)]
+        [Some(dataset), Some(model), Some(estimator), Some(region), Some(calibrator)]
             if problems.is_empty() =>
         {
             Ok(CellConfig {
@@ -173,7 +176,7 @@ pub(super) fn check_cell(
                 dataset,
                 model,
                 estimator,
-                score,
+                region,
                 calibrator,
                 train,
                 metrics,
@@ -182,6 +185,23 @@ pub(super) fn check_cell(
         }
         _ => Err(problems),
     }
+}
+
+/// `score:` is the old name of `region:` (SPEC §4): a document that uses it is read as
+/// if it said `region:` (problems then name `region`); giving both is a problem.
+fn region_alias(doc: &Mapping, problems: &mut Problems) -> Mapping {
+    let mut doc = doc.clone();
+    if let Some(v) = doc.remove("score") {
+        if doc.contains_key("region") {
+            problems.push(
+                "score",
+                "`score` is the old name of `region`: give one of them, not both",
+            );
+        } else {
+            doc.insert("region".into(), v);
+        }
+    }
+    doc
 }
 
 fn seed(doc: &Mapping, problems: &mut Problems) -> u64 {

@@ -88,6 +88,9 @@ pub struct Experiment {
     pub tables: Vec<TableSpec>,
     /// The plugins built while the cells were checked, for the run to take.
     pub plugins: Built,
+    /// Things that are not problems but that the user should know (`validate` prints
+    /// them), e.g. a key given by its old name.
+    pub notices: Vec<String>,
 }
 
 impl Experiment {
@@ -125,13 +128,15 @@ const TOP_KEYS: &[&str] = &[
     "dataset",
     "model",
     "estimator",
-    "score",
+    "region",
     "calibrator",
     "train",
     "metrics",
     "output",
     "tables",
     "matrix",
+    // The old name of `region` (read as `region`; `validate` says so).
+    "score",
 ];
 
 /// Checks a plugin specification of one family by building it (name and parameters).
@@ -203,6 +208,10 @@ pub fn parse_with(
             None => problems.push("", format!("keys must be strings, found {}", kind_of(key))),
         }
     }
+    let root_keys: Vec<String> = root
+        .keys()
+        .filter_map(|k| k.as_str().map(str::to_string))
+        .collect();
     let name = experiment_name(&root, default_name, &mut problems);
     let matrix = Matrix::parse(&root, &mut problems);
     let tables = tables(&root, &mut problems);
@@ -237,6 +246,7 @@ pub fn parse_with(
     if !cells.is_empty() {
         tables::check_pivots(&tables, &cells, &mut problems);
     }
+    let notices = old_names(&root_keys, &matrix.axes);
     problems.into_result(Experiment {
         name,
         file: PathBuf::new(),
@@ -246,7 +256,25 @@ pub fn parse_with(
         source: source.to_string(),
         tables,
         plugins,
+        notices,
     })
+}
+
+/// Notices for keys given by an old name.
+fn old_names(top: &[String], axes: &[String]) -> Vec<String> {
+    let at = top
+        .iter()
+        .any(|k| k == "score")
+        .then_some("score")
+        .or_else(|| axes.iter().any(|a| a == "score").then_some("matrix.score"));
+    at.map(|at| {
+        format!(
+            "{at}: `score` is the old name of `region` (SPEC §4); it is read as `region`, and \
+             problems name it so"
+        )
+    })
+    .into_iter()
+    .collect()
 }
 
 /// Pass 1: the YAML text as the top-level mapping of settings.

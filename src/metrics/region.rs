@@ -24,12 +24,16 @@ use super::{mean, names as n, quantile_sorted, Metrics};
 pub const AREA_FLOOR: f64 = 1e-6;
 
 /// The area metrics of a test stream: `areas` is `N × J` (row-major) at each step's
-/// threshold, `+inf` where the threshold is infinite.
-pub fn area_metrics(areas: &[f64], j: usize) -> Metrics {
+/// threshold `thresholds[t]`. Steps with an infinite threshold are left out; a region
+/// that leaves a future step free (`final`) has an infinite area there, so its
+/// `area_mean` is infinite while its `area_final` is not.
+pub fn area_metrics(areas: &[f64], thresholds: &[f64], j: usize) -> Metrics {
     let mut m = Metrics::default();
     let rows: Vec<&[f64]> = areas
         .chunks_exact(j.max(1))
-        .filter(|r| r.iter().all(|a| a.is_finite()))
+        .zip(thresholds)
+        .filter(|(_, q)| q.is_finite())
+        .map(|(r, _)| r)
         .collect();
     let per_step: Vec<f64> = rows
         .iter()
@@ -125,21 +129,24 @@ mod tests {
 
     #[test]
     fn areas_over_finite_steps() {
-        // Two steps of J = 2, one infinite.
+        // Three steps of J = 2, the second at an infinite threshold.
         let a = [1.0, 3.0, f64::INFINITY, f64::INFINITY, 4.0, 8.0];
-        let m = area_metrics(&a, 2);
+        let m = area_metrics(&a, &[1.0, f64::INFINITY, 2.0], 2);
         assert_eq!(m.get(n::AREA_MEAN), Some(4.0)); // (2 + 6) / 2
         assert_eq!(m.get(n::AREA_FINAL), Some(5.5)); // (3 + 8) / 2
         assert_eq!(m.get(n::AREA_MEDIAN), Some(4.0));
         let log = (2f64.ln() + 6f64.ln()) / 2.0;
         assert!((m.get(n::LOG_AREA).unwrap() - log).abs() < 1e-15);
         // A zero-size region has a finite log area.
-        assert_eq!(
-            area_metrics(&[0.0], 1).get(n::LOG_AREA),
-            Some(AREA_FLOOR.ln())
-        );
-        // Every step infinite: nothing to average.
-        assert_eq!(area_metrics(&[f64::INFINITY], 1).get(n::AREA_MEAN), None);
+        let m = area_metrics(&[0.0], &[0.0], 1);
+        assert_eq!(m.get(n::LOG_AREA), Some(AREA_FLOOR.ln()));
+        // Every threshold infinite: nothing to average.
+        let inf = [f64::INFINITY];
+        assert_eq!(area_metrics(&inf, &inf, 1).get(n::AREA_MEAN), None);
+        // A free step (region `final`): the mean is infinite, the final step is not.
+        let m = area_metrics(&[f64::INFINITY, 2.0], &[1.0], 2);
+        assert_eq!(m.get(n::AREA_MEAN), Some(f64::INFINITY));
+        assert_eq!(m.get(n::AREA_FINAL), Some(2.0));
     }
 
     #[test]

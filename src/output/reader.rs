@@ -48,6 +48,7 @@ pub fn read_manifest(dir: &Path) -> Result<Experiment> {
         tables: m.tables,
         // Nothing built: a run directory is read back to render, plot or merge.
         plugins: Default::default(),
+        notices: Vec::new(),
     })
 }
 

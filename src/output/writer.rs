@@ -269,6 +269,14 @@ fn steps_columns(r: &CellResult, s: &StepColumns) -> (Columns, Meta) {
         .map(|i| Some(crate::metrics::half_width(q[i]?, sigma[i]?)))
         .collect();
     let scenes = (0..n).map(|i| s.data.scene_name(i).to_string()).collect();
+    // The region's mean area over the future steps at q (m²; +inf for an infinite q).
+    let j = s.data.pred_len.max(1);
+    let area = (0..n)
+        .map(|i| {
+            let row = &s.areas?[i * j..(i + 1) * j];
+            Some(row.iter().sum::<f64>() / j as f64)
+        })
+        .collect();
     let mut cols = vec![
         ("step".to_string(), Column::U64((0..n as u64).collect())),
         ("sample_id".into(), Column::U64(s.data.ids.clone())),
@@ -282,6 +290,7 @@ fn steps_columns(r: &CellResult, s: &StepColumns) -> (Columns, Meta) {
         ("score".into(), Column::F64(score)),
         ("covered".into(), Column::Bool(covered)),
         ("half_width".into(), Column::F64(hw)),
+        ("area".into(), Column::F64(area)),
     ];
     for (kk, &k) in s.accuracy.ks.iter().enumerate() {
         let some = |v: &[f64]| Column::F64(v.iter().map(|&x| Some(x)).collect());

@@ -4,7 +4,7 @@
 //! stream, reading q_{t-1} before observing s_t; the test pass is timed, and a NaN
 //! threshold is a failure of the calibrator (never a silently uncovered step).
 use crate::error::Result;
-use cuqds_contract::{Calibrator, PluginError, Predictions, Score, Sigmas, Trajectories};
+use cuqds_contract::{Calibrator, PluginError};
 use std::time::Instant;
 
 /// What a calibrator produced on the test stream.
@@ -40,26 +40,6 @@ pub fn calibrate(
         thresholds: q,
         ns_per_step,
     })
-}
-
-/// s(x_t, y_t) of the top mode at every step of a stream (in parallel: scores are pure).
-pub fn score_stream(
-    score: &dyn Score,
-    data: &Trajectories,
-    preds: &Predictions,
-    sigma: &Sigmas,
-) -> Vec<f64> {
-    use rayon::prelude::*;
-    (0..data.len())
-        .into_par_iter()
-        .map(|i| {
-            score.score(
-                preds.mode(i, preds.top_mode(i)),
-                data.future_of(i),
-                sigma.of(i),
-            )
-        })
-        .collect()
 }
 
 #[cfg(test)]

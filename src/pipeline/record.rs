@@ -1,15 +1,17 @@
 //! Stage `record`: per cell of a group, the accuracy metrics (cached per set of k),
-//! the calibration of its score and calibrator (scores cached per score), the
-//! calibration and uncertainty-quality metrics (SPEC §7, [`metrics::uq`]), and the
-//! hand-over to the [`CellSink`].
-use super::calibrate::{calibrate, score_stream, Calibration};
+//! the calibration of its region's score by its calibrator (each region fitted on the
+//! validation stream once per group, its scores cached), the calibration,
+//! uncertainty-quality and region metrics (SPEC §7, [`metrics::uq`],
+//! [`metrics::region`]), and the hand-over to the [`CellSink`].
+use super::calibrate::{calibrate, Calibration};
 use super::infer::Inference;
 use super::{CellSink, GroupCtx};
 use crate::config::Cell;
 use crate::error::Result;
 use crate::metrics::{self, Metrics, StepAccuracy};
-use cuqds_contract::{DatasetInfo, PluginSpec, Sigmas, Trajectories};
-use cuqds_plugins::{CALIBRATORS, SCORES};
+use cuqds_contract::{DatasetInfo, PluginSpec, Region, Sigmas, StreamView, Trajectories};
+use cuqds_plugins::regions::{area_stream, score_stream, step_score_stream};
+use cuqds_plugins::{CALIBRATORS, REGIONS};
 use std::sync::Arc;
 
 /// What the test stream of one cell produced.
@@ -32,15 +34,28 @@ pub struct StepColumns<'a> {
     pub sigma: Option<&'a Sigmas>,
     pub thresholds: Option<&'a [f64]>,
     pub scores: Option<&'a [f64]>,
+    /// `[N, J]`: the area in m² of each step's region at q_{t-1}.
+    pub areas: Option<&'a [f64]>,
     pub accuracy: &'a StepAccuracy,
+}
+
+/// A region of the group, fitted on the validation stream, with its score streams.
+struct Scored {
+    spec: PluginSpec,
+    region: Box<dyn Region>,
+    val: Vec<f64>,
+    test: Vec<f64>,
+    /// `[N_test, J]` per-step scores (coverage per horizon).
+    test_steps: Vec<f64>,
 }
 
 /// Values shared by the cells of a group, computed on first use.
 #[derive(Default)]
 struct Shared {
     accuracy: Vec<(Vec<usize>, StepAccuracy)>,
-    /// (score spec, validation scores, test scores).
-    scores: Vec<(PluginSpec, Vec<f64>, Vec<f64>)>,
+    scores: Vec<Scored>,
+    /// Retention of the top-mode ADE by sigma (independent of region and calibrator).
+    retention: Option<Metrics>,
 }
 
 pub(super) fn record(
@@ -69,16 +84,17 @@ fn record_cell(
     let c = &cell.config;
     let ai = shared.accuracy_of(inf, &c.metrics.ks);
     let si = shared.scores_of(ctx, cell, inf)?;
-    let acc = &shared.accuracy[ai].1;
-    let mut m = metrics::accuracy_metrics(acc, c.metrics.miss_threshold);
-    let mut calibration: Option<(Calibration, &[f64])> = None;
+    let mut m = metrics::accuracy_metrics(&shared.accuracy[ai].1, c.metrics.miss_threshold);
+    let mut calibration: Option<(Calibration, &[f64], Vec<f64>)> = None;
     let mut strata = None;
     if let (Some(si), Some(sigma)) = (si, &inf.test.sigma) {
-        let (_, vs, ts) = &shared.scores[si];
+        let retention = shared.retention(inf, sigma);
         let mut cal = ctx.plugin("calibrator", &c.calibrator, c, |s, b| {
             CALIBRATORS.build(s, b)
         })?;
-        let q = calibrate(&c.calibrator.name, cal.as_mut(), vs, ts)?;
+        let scored = &shared.scores[si];
+        let ts = &scored.test;
+        let q = calibrate(&c.calibrator.name, cal.as_mut(), &scored.val, ts)?;
         m.extend(metrics::calibration_metrics(&metrics::CalibrationInput {
             alpha: c.alpha,
             scores: ts,
@@ -97,22 +113,35 @@ fn record_cell(
             thresholds: &q.thresholds,
         });
         m.extend(uq);
+        let view = stream_view(inf.test.data, &inf.test.preds, sigma);
+        let areas = area_stream(scored.region.as_ref(), &view, &q.thresholds);
+        m.extend(region_metrics(
+            c.alpha,
+            &areas,
+            &scored.test_steps,
+            &q.thresholds,
+            view.pred_len(),
+        ));
+        m.extend(retention);
         strata = Some(st);
-        calibration = Some((q, ts));
+        calibration = Some((q, ts, areas));
     }
     let result = CellResult {
         cell: cell.clone(),
         metrics: m,
-        ns_per_step: calibration.as_ref().map(|(q, _)| q.ns_per_step),
+        ns_per_step: calibration.as_ref().map(|(q, _, _)| q.ns_per_step),
         info: inf.info.clone(),
         strata,
     };
     let steps = StepColumns {
         data: inf.test.data,
         sigma: inf.test.sigma.as_ref(),
-        thresholds: calibration.as_ref().map(|(q, _)| q.thresholds.as_slice()),
-        scores: calibration.as_ref().map(|(_, s)| *s),
-        accuracy: acc,
+        thresholds: calibration
+            .as_ref()
+            .map(|(q, _, _)| q.thresholds.as_slice()),
+        scores: calibration.as_ref().map(|(_, s, _)| *s),
+        areas: calibration.as_ref().map(|(_, _, a)| a.as_slice()),
+        accuracy: &shared.accuracy[ai].1,
     };
     sink.cell_done(&result, steps)?;
     Ok(result)
@@ -129,20 +158,61 @@ impl Shared {
         self.accuracy.len() - 1
     }
 
-    /// Index of the score streams of the cell's score, computed on first use; `None`
-    /// when the group has no sigma (estimator `none`: nothing to calibrate).
+    /// Index of the fitted region of the cell and its score streams, computed on
+    /// first use; `None` when the group has no sigma (estimator `none`: nothing to
+    /// calibrate). The region is fitted on the validation stream only.
     fn scores_of(&mut self, ctx: &GroupCtx, cell: &Cell, inf: &Inference) -> Result<Option<usize>> {
         let c = &cell.config;
         let (Some(sv), Some(st)) = (&inf.val.sigma, &inf.test.sigma) else {
             return Ok(None);
         };
-        if let Some(i) = self.scores.iter().position(|(s, _, _)| *s == c.score) {
+        if let Some(i) = self.scores.iter().position(|s| s.spec == c.region) {
             return Ok(Some(i));
         }
-        let score = ctx.plugin("score", &c.score, c, |s, b| SCORES.build(s, b))?;
-        let vs = score_stream(score.as_ref(), inf.val.data, &inf.val.preds, sv);
-        let ts = score_stream(score.as_ref(), inf.test.data, &inf.test.preds, st);
-        self.scores.push((c.score.clone(), vs, ts));
+        let mut region = ctx.plugin("region", &c.region, c, |s, b| REGIONS.build(s, b))?;
+        let val = stream_view(inf.val.data, &inf.val.preds, sv);
+        let test = stream_view(inf.test.data, &inf.test.preds, st);
+        region.fit(&val)?;
+        self.scores.push(Scored {
+            spec: c.region.clone(),
+            val: score_stream(region.as_ref(), &val),
+            test: score_stream(region.as_ref(), &test),
+            test_steps: step_score_stream(region.as_ref(), &test),
+            region,
+        });
         Ok(Some(self.scores.len() - 1))
     }
+
+    /// `retention_auc` of the group's test stream, computed once.
+    fn retention(&mut self, inf: &Inference, sigma: &Sigmas) -> Metrics {
+        self.retention
+            .get_or_insert_with(|| {
+                let data = inf.test.data;
+                let ade: Vec<f64> = (0..data.len())
+                    .map(|i| {
+                        let top = inf.test.preds.mode(i, inf.test.preds.top_mode(i));
+                        metrics::ade_fde(top, data.future_of(i)).0
+                    })
+                    .collect();
+                let s: Vec<f64> = (0..data.len()).map(|i| sigma.scalar(i)).collect();
+                metrics::region::retention_metrics(&s, &ade)
+            })
+            .clone()
+    }
+}
+
+fn stream_view<'a>(
+    data: &'a Trajectories,
+    preds: &'a cuqds_contract::Predictions,
+    sigma: &'a Sigmas,
+) -> StreamView<'a> {
+    StreamView { data, preds, sigma }
+}
+
+/// Area and per-horizon coverage of one cell (SPEC §7, region size).
+fn region_metrics(alpha: f64, areas: &[f64], steps: &[f64], q: &[f64], j: usize) -> Metrics {
+    let mut m = metrics::region::area_metrics(areas, q, j);
+    let per = metrics::region::coverage_per_horizon(steps, q, j);
+    m.extend(metrics::region::horizon_metrics(&per, alpha));
+    m
 }
