@@ -414,9 +414,12 @@ pub trait JointLoss: Send {
     /// whole forward pass (modes, logits and the optional encoding); `batch.future`
     /// is set.
     fn loss(&self, batch: &Batch, top: &Tensor, fwd: &Forward) -> PluginResult<Tensor>;
-    /// Training is over (or the trained parameters were loaded): drop caches that
+    /// The trainer is done with omega: `trained` is true when it trained omega with
+    /// the base model or loaded such a trained omega from the checkpoint, false when
+    /// it prepared the hook but trained nothing (w2 = 0). An estimator keeps its
+    /// jointly trained parameters only after `finish(true)`, and drops caches that
     /// depend on the parameters. Default: nothing.
-    fn finish(&mut self) -> PluginResult<()> {
+    fn finish(&mut self, _trained: bool) -> PluginResult<()> {
         Ok(())
     }
     /// How the trainer steps omega. Default: [`JointOptimiser::Shared`], the model's

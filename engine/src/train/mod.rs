@@ -244,14 +244,14 @@ impl Trainer<'_> {
         // estimator derives in `prepare` exists; L2 only takes part with w2 > 0.
         if cfg.w2 == 0.0 {
             if let Some(j) = joint.take() {
-                j.finish()?;
+                j.finish(false)?;
             }
         }
         let cache = self.checkpoint(joint.is_some(), device);
         let (model_parameters, estimator_parameters) = parameter_counts(model, joint.as_deref());
         if let Some(mut report) = self.cached(&cache, model, joint.as_deref_mut()) {
             if let Some(j) = joint {
-                j.finish()?;
+                j.finish(true)?;
             }
             report.model_parameters = model_parameters;
             report.estimator_parameters = estimator_parameters;
@@ -271,7 +271,7 @@ impl Trainer<'_> {
         };
         let (epochs, best_epoch, stopped_early) = fit.train(train, val)?;
         if let Some(j) = joint.as_deref_mut() {
-            j.finish()?;
+            j.finish(true)?;
         }
         let seconds = start.elapsed().as_secs_f64();
         let report = TrainReport {

@@ -16,6 +16,7 @@
 //! fitted afterwards on the fixed model's training residuals) and predicts sigma from
 //! the inputs alone at test time. At the defaults (d = 32, 4 heads, L = 20) it has
 //! 6,113 parameters (measured by the trainer).
+use super::residuals::top_mode_residuals;
 use cuqds_contract::{
     defaults, BaseModel, Estimator, Plugin, PluginError, PluginResult, Predictions, Sigmas,
     Trajectories, D,
@@ -140,22 +141,12 @@ pub struct Direct {
     seed: u64,
     vs: nn::VarStore,
     net: Option<Net>,
-    /// Parameter values right after `prepare`: unchanged means not trained jointly.
-    initial: Option<Vec<f32>>,
+    /// The trainer trained the head jointly with the base model, or loaded it so
+    /// trained (`JointLoss::finish`): `fit` then keeps it.
+    trained_jointly: bool,
 }
 
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
-
-fn flat(vs: &nn::VarStore) -> Vec<f32> {
-    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    vars.iter()
-        .flat_map(|(_, t)| {
-            Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1).to_device(Device::Cpu))
-                .unwrap_or_default()
-        })
-        .collect()
-}
 
 impl Direct {
     pub fn new(p: Params, seed: u64) -> Self {
@@ -164,7 +155,7 @@ impl Direct {
             seed,
             vs: nn::VarStore::new(Device::Cpu),
             net: None,
-            initial: None,
+            trained_jointly: false,
         }
     }
 
@@ -190,7 +181,7 @@ impl Direct {
                 .copy_(&Tensor::from_slice(&[rms]).to_device(net.scale.device()))
         });
         self.net = Some(net);
-        self.initial = Some(flat(&self.vs));
+        self.trained_jointly = false;
     }
 
     fn nll(log_var: &Tensor, e: &Tensor) -> Tensor {
@@ -237,6 +228,10 @@ impl JointLoss for Direct {
         let e = routed_residual(self.p.model_grad, future, top, fwd);
         Ok(Self::nll(&net.forward(&batch.history), &e))
     }
+    fn finish(&mut self, trained: bool) -> PluginResult<()> {
+        self.trained_jointly = trained;
+        Ok(())
+    }
 }
 
 impl Estimator for Direct {
@@ -246,14 +241,13 @@ impl Estimator for Direct {
         _val: &Trajectories,
         model: &dyn BaseModel,
     ) -> PluginResult<()> {
-        let trained_jointly = self.net.is_some() && self.initial.as_ref() != Some(&flat(&self.vs));
-        if trained_jointly {
+        if self.net.is_some() && self.trained_jointly {
             return Ok(());
         }
         // Fit on the fixed base model's residuals.
         self.build_net(train);
         let preds = model.predict(train)?;
-        let res = super::gpr::top_mode_residuals(train, &preds);
+        let res = top_mode_residuals(train, &preds);
         let (n, j) = (train.len(), train.pred_len);
         let e_all = Tensor::from_slice(&res.iter().map(|&v| v as f32).collect::<Vec<_>>())
             .view([n as i64, j as i64, D as i64])

@@ -1,6 +1,9 @@
 //! Uncertainty estimators (SPEC §5).
 use cuqds_contract_torch::TorchEstimator;
 
+pub mod residuals;
+#[cfg(test)]
+mod suite;
 #[cfg(test)]
 mod test_support;
 

@@ -28,6 +28,7 @@
 //!   step t before passing step t's residual to `observe`, so sigma_t depends on
 //!   outcomes of steps < t only. The window carries over from training to validation
 //!   to test, which are consecutive in time.
+use super::residuals::{magnitude, naive_residuals, top_mode_residuals};
 use cuqds_contract::{
     defaults, BaseModel, Estimator, OnlineEstimator, Plugin, PluginError, PluginResult,
     Predictions, Sigmas, Stage, Trajectories, D,
@@ -112,11 +113,9 @@ pub struct SpciEstimator {
     /// The joint head's var store (empty until `prepare`).
     vs: nn::VarStore,
     head: Option<JointHead>,
-}
-
-/// RMS of a residual over its coordinates.
-fn magnitude(residual: &[f64]) -> f64 {
-    (residual.iter().map(|e| e * e).sum::<f64>() / residual.len().max(1) as f64).sqrt()
+    /// The trainer trained the head jointly with the base model, or loaded it so
+    /// trained (`JointLoss::finish`): `fit` then keeps it.
+    trained_jointly: bool,
 }
 
 fn softplus(z: f64) -> f64 {
@@ -162,6 +161,7 @@ impl SpciEstimator {
             recent: VecDeque::new(),
             vs: nn::VarStore::new(Device::Cpu),
             head: None,
+            trained_jointly: false,
         }
     }
 
@@ -236,15 +236,6 @@ impl SpciEstimator {
         Ok(())
     }
 
-    /// Whether joint training moved the head from where `prepare` put it (bias
-    /// `initial_bias()`, zero weights): it was trained, or loaded trained.
-    fn trained_jointly(&self) -> bool {
-        self.head.as_ref().is_some_and(|h| {
-            let weights = Vec::<f64>::try_from(h.weights.detach()).unwrap_or_default();
-            h.bias.double_value(&[0]) != initial_bias() || weights.iter().any(|&w| w != 0.0)
-        })
-    }
-
     /// sigma `[B]` (in units of r̄) of a training minibatch with magnitudes / r̄ `mags`
     /// `[B]` (detached), each sample seeing the `window` magnitudes fed before it.
     fn batch_sigma(&self, head: &JointHead, mags: &[f64]) -> Tensor {
@@ -274,7 +265,7 @@ impl JointLoss for SpciEstimator {
     fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
         // r̄ before any training: the magnitude of a constant-velocity extrapolation.
         let jd = train.pred_len * D;
-        let res = super::gpr::naive_residuals(train);
+        let res = naive_residuals(train);
         let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
         self.scale = (mags.iter().sum::<f64>() / mags.len().max(1) as f64).max(1e-9);
         let mut vs = nn::VarStore::new(self.vs.device());
@@ -292,6 +283,7 @@ impl JointLoss for SpciEstimator {
             weights,
             window: RefCell::new(VecDeque::new()),
         });
+        self.trained_jointly = false;
         Ok(())
     }
     fn loss(&self, batch: &Batch, top: &Tensor, _fwd: &Forward) -> PluginResult<Tensor> {
@@ -323,6 +315,10 @@ impl JointLoss for SpciEstimator {
         }
         Ok(nll(&sq, &sigma, jd))
     }
+    fn finish(&mut self, trained: bool) -> PluginResult<()> {
+        self.trained_jointly = trained;
+        Ok(())
+    }
 }
 
 impl Estimator for SpciEstimator {
@@ -333,16 +329,15 @@ impl Estimator for SpciEstimator {
         model: &dyn BaseModel,
     ) -> PluginResult<()> {
         let jd = train.pred_len * D;
-        let train_res = super::gpr::top_mode_residuals(train, &model.predict(train)?);
+        let train_res = top_mode_residuals(train, &model.predict(train)?);
         let train_mags: Vec<f64> = train_res.chunks_exact(jd).map(magnitude).collect();
         let w = self.p.window;
-        if self.trained_jointly() {
-            let head = self.head.as_ref().expect("trained jointly");
+        if let Some(head) = self.head.as_ref().filter(|_| self.trained_jointly) {
             self.bias = head.bias.double_value(&[0]);
             self.weights =
                 Vec::<f64>::try_from(head.weights.detach()).unwrap_or_else(|_| vec![0.0; w]);
         } else if self.p.fit_on == FitOn::Validation && !val.is_empty() {
-            let res = super::gpr::top_mode_residuals(val, &model.predict(val)?);
+            let res = top_mode_residuals(val, &model.predict(val)?);
             let mags: Vec<f64> = res.chunks_exact(jd).map(magnitude).collect();
             let before = &train_mags[train_mags.len().saturating_sub(w)..];
             self.fit_head(before, &mags, &squared_norms(&res, jd), jd)?;
@@ -379,7 +374,7 @@ impl Estimator for SpciEstimator {
         ];
         r.push((
             "trained_jointly".to_string(),
-            f64::from(u8::from(self.trained_jointly())),
+            f64::from(u8::from(self.trained_jointly)),
         ));
         r
     }
@@ -431,6 +426,7 @@ mod tests {
             recent: e.recent.clone(),
             vs: nn::VarStore::new(Device::Cpu),
             head: None,
+            trained_jointly: false,
         };
         e.begin_stream(Stage::Test);
         outcomes
@@ -549,6 +545,8 @@ mod tests {
     #[test]
     fn joint_sigma_is_causal_on_the_stream() {
         let mut e = joint_head();
+        // The trainer says the head was trained (its weights are not `prepare`'s).
+        JointLoss::finish(&mut e, true).unwrap();
         let data = golden_data(60);
         e.fit(&data, &golden_data(0), &Stay).unwrap();
         assert_eq!(e.weights[0], 0.5, "fit kept the jointly trained head");
