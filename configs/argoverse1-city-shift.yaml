@@ -14,7 +14,7 @@ model:
   name: constant_velocity
   params: {modes: 6, window: 4}
 estimator: {name: constant}
-score: {name: box}
+region: {name: box}
 matrix:
   calibrator:
     - {name: none}

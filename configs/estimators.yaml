@@ -21,7 +21,7 @@ dataset:
 model:
   name: mlp
   params: {modes: 6, hidden: [128, 128]}
-score: {name: box}
+region: {name: box}
 train:
   epochs: 8
   batch_size: 256

@@ -13,7 +13,7 @@ model:
   name: constant_velocity
   params: {modes: 1, window: 2}
 estimator: {name: constant}
-score: {name: box}
+region: {name: box}
 metrics: {ks: [1]}
 matrix:
   dataset.params.scene: [eth, hotel, univ, zara1, zara2]

@@ -13,7 +13,7 @@ dataset:
 model:
   name: mlp
 estimator: {name: constant}
-score: {name: box}
+region: {name: box}
 calibrator: {name: p_control}
 train:
   epochs: 10

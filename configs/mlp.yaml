@@ -22,7 +22,7 @@ model:
   name: mlp
   params: {modes: 6, hidden: [128, 128]}
 estimator: {name: constant}
-score: {name: box}
+region: {name: box}
 train:
   epochs: 8
   batch_size: 256

@@ -17,7 +17,7 @@ dataset:
       - {kind: noise_ramp, from: 1.0, to: 3.0}
       - {kind: regime_mix, from: 0.1, to: 0.4}
 estimator: {name: constant}
-score: {name: box}
+region: {name: box}
 calibrator: {name: none}
 train:
   epochs: 30

@@ -17,7 +17,7 @@ dataset:
       - {kind: noise_ramp, from: 1.0, to: 2.5}
       - {kind: regime_mix, from: 0.1, to: 0.4}
       - {kind: abrupt, at: 0.6, factor: 1.5, target: dynamics}
-score: {name: box}
+region: {name: box}
 train:
   w1: 1.0
   w2: 1.0

@@ -26,7 +26,7 @@ dataset:
 model:
   name: mlp
   params: {modes: 6, hidden: [128, 128]}
-score: {name: box}
+region: {name: box}
 train:
   w1: 1.0
   w2: 1.0

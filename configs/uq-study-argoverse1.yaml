@@ -13,7 +13,7 @@ dataset:
 model:
   name: constant_velocity
   params: {modes: 6, window: 4}
-score: {name: box}
+region: {name: box}
 matrix:
   seed: [7, 8, 9]
   estimator:

@@ -17,7 +17,7 @@ dataset:
 model:
   name: mlp
   params: {modes: 6, hidden: [128, 128]}
-score: {name: box}
+region: {name: box}
 calibrator: {name: p_control, params: {beta: 0.01}}
 train:
   epochs: 8

@@ -19,7 +19,7 @@ dataset:
 model:
   name: mlp
   params: {modes: 6, hidden: [128, 128]}
-score: {name: box}
+region: {name: box}
 train:
   w2: 1.0
   epochs: 8

@@ -112,8 +112,21 @@ pub mod names {
         LONGEST_MISS_RUN,
         RECOVERY_STEPS,
         HALF_WIDTH_MEAN,
+        AREA_MEAN,
         INTERVAL_SCORE,
         NS_PER_STEP,
+    ];
+    /// The region table of a run: size, per-horizon coverage, retention (SPEC §7).
+    pub const REGION_TABLE: &[&str] = &[
+        CR,
+        AREA_MEAN,
+        AREA_MEDIAN,
+        AREA_FINAL,
+        LOG_AREA,
+        HORIZON_GAP,
+        HORIZON_CR_MIN,
+        RETENTION_AUC,
+        RETENTION_AUC_NORM,
     ];
     /// The league table of `cuqds calibrate` (no NLL: no residuals there).
     pub const CALIBRATE_TABLE: &[&str] = &[

@@ -36,6 +36,7 @@ pub const PRESETS: &[&str] = &[
     "gpr_vs_direct",
     "cp_vs_pcontrol",
     "uq_quality",
+    "regions",
 ];
 
 fn accuracy_metrics() -> Vec<String> {
@@ -115,6 +116,13 @@ pub fn preset(name: &str) -> Option<Pivot> {
                 filter,
             }
         }
+        "regions" => Pivot {
+            title: "Regions — coverage and size (m²) by region × calibrator".into(),
+            rows: strs(&["estimator", "region"]),
+            cols: strs(&["calibrator"]),
+            metrics: strs(&["cr", "area_mean", "area_final", "horizon_gap", "lce_100"]),
+            filter,
+        },
         // Evaluated by [`uq_quality`] (its rows depend on the run, its skill column on
         // the cells' steps); this form names its metrics for the config checks.
         "uq_quality" => Pivot {

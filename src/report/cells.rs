@@ -134,6 +134,18 @@ pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
         );
         out.push_str(&markdown(&exp.axes, &rows, names::UQ_TABLE));
     }
+    if results
+        .iter()
+        .any(|r| r.metrics.0.iter().any(|(n, _)| n == names::AREA_MEAN))
+    {
+        out.push_str(
+            "\n\n## Regions (test stream)\n\narea_*: m² of the region at q, mean over future \
+             steps (area_final: the last step), over the steps with a finite q; horizon_gap: \
+             worst |coverage of future step j − (1 − alpha)|; retention_auc: area under the \
+             top-mode ADE retention curve by sigma (_norm: 1 oracle, 0 random).\n\n",
+        );
+        out.push_str(&markdown(&exp.axes, &rows, names::REGION_TABLE));
+    }
     out.push_str(&league_table(exp, results));
     out.push('\n');
     out
