@@ -235,7 +235,13 @@ impl CellSink for RunWriter {
         if self.write_steps {
             let (cols, meta) = steps_columns(r, &s);
             self.write_steps_table(&r.cell.id, cols, meta)?;
+            if let Some(g) = s.gallery {
+                let path = self.cell_dir(&r.cell.id).join("gallery.json");
+                let v = records::canonical(g).map_err(|e| format_err(&path, e))?;
+                write_text(&path, &(v.to_string() + "\n"))?;
+            }
         }
+        // Written last: a cell is complete once its result.json exists.
         self.write_result(r)?;
         Ok(())
     }

@@ -19,6 +19,7 @@
 //! the two paths share the NaN guard and the timing.
 pub mod calibrate;
 pub mod fit;
+pub mod gallery;
 mod infer;
 pub mod interrupt;
 pub mod load;

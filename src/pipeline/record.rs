@@ -36,6 +36,8 @@ pub struct StepColumns<'a> {
     pub scores: Option<&'a [f64]>,
     /// `[N, J]`: the area in m² of each step's region at q_{t-1}.
     pub areas: Option<&'a [f64]>,
+    /// Six samples with their calibrated regions, for the gallery plot.
+    pub gallery: Option<&'a super::gallery::Gallery>,
     pub accuracy: &'a StepAccuracy,
 }
 
@@ -86,6 +88,7 @@ fn record_cell(
     let si = shared.scores_of(ctx, cell, inf)?;
     let mut m = metrics::accuracy_metrics(&shared.accuracy[ai].1, c.metrics.miss_threshold);
     let mut calibration: Option<(Calibration, &[f64], Vec<f64>)> = None;
+    let mut gallery = None;
     let mut strata = None;
     if let (Some(si), Some(sigma)) = (si, &inf.test.sigma) {
         let retention = shared.retention(inf, sigma);
@@ -124,6 +127,14 @@ fn record_cell(
         ));
         m.extend(retention);
         strata = Some(st);
+        let (data, preds) = (inf.test.data, &inf.test.preds);
+        gallery = Some(super::gallery::gallery(
+            scored.region.as_ref(),
+            data,
+            preds,
+            sigma,
+            &q.thresholds,
+        ));
         calibration = Some((q, ts, areas));
     }
     let result = CellResult {
@@ -141,6 +152,7 @@ fn record_cell(
             .map(|(q, _, _)| q.thresholds.as_slice()),
         scores: calibration.as_ref().map(|(_, s, _)| *s),
         areas: calibration.as_ref().map(|(_, _, a)| a.as_slice()),
+        gallery: gallery.as_ref(),
         accuracy: &shared.accuracy[ai].1,
     };
     sink.cell_done(&result, steps)?;

@@ -9,6 +9,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
+mod gallery;
 mod reliability;
 
 /// Per-step series of one cell.
@@ -271,6 +272,7 @@ pub fn plot_run(
         }
     }
     written.extend(reliability::plot_reliability(dir, exp, font.is_some())?);
+    written.extend(gallery::plot_gallery(dir, exp, font.is_some())?);
     Ok(written)
 }
 
