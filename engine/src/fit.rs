@@ -2,12 +2,49 @@
 //! then trained. Gradient-trained models go through the trainer (joint loss with the
 //! estimator's hook, checkpoint cache, per-training logs in the run directory); other
 //! models `fit`. The estimator's own post-hoc fit follows, on the trained model; both
-//! are then handed to the core pipeline as plain `dyn BaseModel` / `dyn Estimator`.
+//! are then handed to the core pipeline as plain `dyn BaseModel` / `dyn Estimator`,
+//! the model behind [`Checked`], which checks every prediction it returns.
 use crate::train::{TrainReport, Trainer};
 use cuqds::pipeline::{Fitted, GroupCtx, Loaded};
 use cuqds::Result;
+use cuqds_contract::{BaseModel, PluginResult, Predictions, Trajectories};
+use cuqds_contract_torch::train::check_predictions;
 use cuqds_contract_torch::{TorchEstimator, TorchModel};
 use cuqds_plugins_torch::{ESTIMATORS, MODELS};
+
+/// A fitted model whose predictions are checked before anyone uses them: K =
+/// `modes()` modes of J steps for every sample, finite coordinates, finite
+/// non-negative probabilities (`check_predictions`). Gradient-trained models also
+/// check every batch (`TrainableModel::predict_batched`); this covers every model,
+/// also those that predict without tensors. An error names the model and the stage.
+pub struct Checked {
+    name: String,
+    inner: Box<dyn TorchModel>,
+}
+
+impl Checked {
+    pub fn new(name: impl Into<String>, inner: Box<dyn TorchModel>) -> Self {
+        Self {
+            name: name.into(),
+            inner,
+        }
+    }
+}
+
+impl BaseModel for Checked {
+    fn modes(&self) -> usize {
+        self.inner.modes()
+    }
+    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
+        let p = self.inner.predict(data)?;
+        let (n, k, j) = (data.len(), self.inner.modes(), data.pred_len);
+        check_predictions(&self.name, "inference", &p, n, k, j)?;
+        Ok(p)
+    }
+    fn fit(&mut self, train: &Trajectories, val: &Trajectories) -> PluginResult<()> {
+        self.inner.fit(train, val)
+    }
+}
 
 pub fn fit(ctx: &GroupCtx, data: &Loaded) -> Result<Fitted> {
     let cfg = ctx.config();
@@ -24,14 +61,18 @@ pub fn fit(ctx: &GroupCtx, data: &Loaded) -> Result<Fitted> {
         model.fit(&data.splits.train, &data.splits.val)?;
         sp.finish();
     }
+    let model = Checked::new(&cfg.model.name, model);
     let sp = ctx.progress.spinner(format!(
         "{} fitting estimator {}",
         ctx.tag, cfg.estimator.name
     ));
-    estimator.fit(&data.splits.train, &data.splits.val, &*model)?;
+    estimator.fit(&data.splits.train, &data.splits.val, &model)?;
     sp.finish();
     report_fit(ctx, estimator.as_ref())?;
-    Ok(Fitted { model, estimator })
+    Ok(Fitted {
+        model: Box::new(model),
+        estimator,
+    })
 }
 
 /// Gradient training (or a cache hit) of a trainable model with the estimator's

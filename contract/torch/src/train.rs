@@ -131,7 +131,6 @@ impl Forward {
     }
 }
 
-/// `[B, J, 2]` mode `idx[b]` of `modes[b]` (`modes` `[B, K, J, 2]`, `idx` `[B]` int64).
 /// `"{model}: {what} has shape {got:?}, expected {expected}"`, a runtime failure.
 pub fn shape_error(model: &str, what: &str, expected: String, got: Vec<i64>) -> PluginError {
     PluginError::runtime(format!(
@@ -139,9 +138,109 @@ pub fn shape_error(model: &str, what: &str, expected: String, got: Vec<i64>) -> 
     ))
 }
 
+/// Check a model's output for a batch of `b` samples and J = `pred_len`: modes
+/// `[B, K, J, 2]` and logits `[B, K]` with one K (`k`, when the model declares it), and
+/// with `finite` every value finite. The one check of every model's output: the
+/// trainer runs it on every batch (values on the first), inference on every batch,
+/// `torchscript` and `torch_export` on a dummy batch. The error names the model, the
+/// stage (e.g. `training`, `inference`), and the expected and actual shapes, instead
+/// of the libtorch panic a mismatched shape would cause in the loss.
+pub fn check_output(
+    model: &str,
+    stage: &str,
+    fwd: &Forward,
+    b: usize,
+    k: Option<usize>,
+    pred_len: usize,
+    finite: bool,
+) -> PluginResult<()> {
+    let (m, l) = (fwd.modes.size(), fwd.logits.size());
+    let who = format!("model `{model}` ({stage})");
+    let b = b as i64;
+    let kk = k.map(|k| k as i64).or(m.get(1).copied()).unwrap_or(-1);
+    let kname = k.map_or("K".to_string(), |k| k.to_string());
+    let modes_ok = m.len() == 4
+        && m[0] == b
+        && m[1] >= 1
+        && k.is_none_or(|k| m[1] == k as i64)
+        && m[2] == pred_len as i64
+        && m[3] == D as i64;
+    if !modes_ok {
+        return Err(shape_error(
+            &who,
+            "modes",
+            format!("[{b}, {kname}, {pred_len}, {D}] = [B, K, J, 2]"),
+            m,
+        ));
+    }
+    if l != [b, kk] {
+        return Err(shape_error(
+            &who,
+            "logits",
+            format!("{:?} = [B, K] (K = {kk}, as the modes)", [b, kk]),
+            l,
+        ));
+    }
+    if finite {
+        for (what, t) in [("modes", &fwd.modes), ("logits", &fwd.logits)] {
+            if t.numel() > 0 && t.isfinite().all().int64_value(&[]) == 0 {
+                return Err(PluginError::runtime(format!(
+                    "{who}: {what} have non-finite values (NaN or infinite)"
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Check a model's predictions of a whole split of `n` samples: K = `k` modes of
+/// J = `pred_len` steps each (`[N, K, J, 2]` coordinates, `[N, K]` probabilities),
+/// finite coordinates, finite non-negative probabilities. The inference check of
+/// every model, also those that predict without tensors (`constant_velocity`,
+/// `predictions`); errors name the model and the stage as [`check_output`]'s do.
+pub fn check_predictions(
+    model: &str,
+    stage: &str,
+    p: &Predictions,
+    n: usize,
+    k: usize,
+    pred_len: usize,
+) -> PluginResult<()> {
+    let who = format!("model `{model}` ({stage})");
+    let (got_k, got_j) = (p.modes_per_sample, p.pred_len);
+    let shape = |m: usize, q: usize| format!("{m} coordinates and {q} probabilities");
+    if (got_k, got_j) != (k, pred_len)
+        || p.modes.len() != n * k * pred_len * D
+        || p.probs.len() != n * k
+    {
+        return Err(PluginError::runtime(format!(
+            "{who}: predictions of K = {got_k} modes of {got_j} steps ({}), expected \
+             [{n}, {k}, {pred_len}, {D}] = [N, K, J, 2] with K = modes = {k} ({})",
+            shape(p.modes.len(), p.probs.len()),
+            shape(n * k * pred_len * D, n * k)
+        )));
+    }
+    if let Some(i) = p.modes.iter().position(|v| !v.is_finite()) {
+        let sample = i / (k * pred_len * D).max(1);
+        return Err(PluginError::runtime(format!(
+            "{who}: sample {sample} has a non-finite coordinate ({})",
+            p.modes[i]
+        )));
+    }
+    if let Some(i) = p.probs.iter().position(|q| !(q.is_finite() && *q >= 0.0)) {
+        return Err(PluginError::runtime(format!(
+            "{who}: sample {} has mode probability {}, expected a finite number >= 0",
+            i / k.max(1),
+            p.probs[i]
+        )));
+    }
+    Ok(())
+}
+
 /// Run a dummy batch of two samples of `obs_len` observed steps through an external
-/// model (`call`) and check its output shapes against K = `k` modes of `pred_len`
-/// steps: the check both `torchscript` and `torch_export` run once per data shape.
+/// model (`call`) and check its output ([`check_output`]) against K = `k` modes of
+/// `pred_len` steps: the check both `torchscript` and `torch_export` run once per
+/// data shape.
 pub fn check_dummy_batch(
     model: &str,
     obs_len: usize,
@@ -157,32 +256,20 @@ pub fn check_dummy_batch(
         neighbour_mask: None,
         pred_len,
     };
-    let (m, l) = tch::no_grad(|| call(&batch))?;
-    let k = k as i64;
-    let want_m = [2, k, pred_len as i64, 2];
-    if m.size() != want_m {
-        return Err(shape_error(
-            model,
-            "modes (for a dummy batch of 2 samples)",
-            format!("{want_m:?} = [B, K, J, 2] with K = modes = {k}, J = {pred_len}"),
-            m.size(),
-        ));
-    }
-    if l.size() != [2, k] {
-        return Err(shape_error(
-            model,
-            "logits (for a dummy batch of 2 samples)",
-            format!("[2, {k}] = [B, K]"),
-            l.size(),
-        ));
-    }
-    Ok(())
+    let (modes, logits) = tch::no_grad(|| call(&batch))?;
+    let fwd = Forward {
+        modes,
+        logits,
+        encoding: None,
+    };
+    let stage = "a dummy batch of 2 samples";
+    check_output(model, stage, &fwd, 2, Some(k), pred_len, true)
 }
 
 impl Forward {
     /// The outputs of an external model (TorchScript, AOTInductor package) for `batch`,
-    /// checked: `modes` `[B, K, J, 2]` and `logits` `[B, K]`; `model` names the kind of
-    /// model in the error.
+    /// checked ([`check_output`], shapes only): `modes` `[B, K, J, 2]` and `logits`
+    /// `[B, K]`; `model` names the model in the error.
     pub fn checked(
         model: &str,
         modes: Tensor,
@@ -190,33 +277,25 @@ impl Forward {
         batch: &Batch,
         k: usize,
     ) -> PluginResult<Forward> {
-        let b = batch.history.size()[0];
-        let k = k as i64;
-        let want = [b, k, batch.pred_len as i64, 2];
-        if modes.size() != want {
-            return Err(shape_error(
-                model,
-                "modes",
-                format!("{want:?}"),
-                modes.size(),
-            ));
-        }
-        if logits.size() != [b, k] {
-            return Err(shape_error(
-                model,
-                "logits",
-                format!("[{b}, {k}]"),
-                logits.size(),
-            ));
-        }
-        Ok(Forward {
+        let fwd = Forward {
             modes,
             logits,
             encoding: None,
-        })
+        };
+        check_output(
+            model,
+            "forward",
+            &fwd,
+            batch.len(),
+            Some(k),
+            batch.pred_len,
+            false,
+        )?;
+        Ok(fwd)
     }
 }
 
+/// `[B, J, 2]` mode `idx[b]` of `modes[b]` (`modes` `[B, K, J, 2]`, `idx` `[B]` int64).
 pub fn gather_mode(modes: &Tensor, idx: &Tensor) -> Tensor {
     let s = modes.size();
     let (j, d) = (s[2], s[3]);
@@ -292,6 +371,10 @@ pub trait TrainableModel: Send {
     /// The parameters (and buffers) saved in checkpoints and stepped by the optimiser.
     fn var_store(&self) -> &nn::VarStore;
     fn var_store_mut(&mut self) -> &mut nn::VarStore;
+    /// The model's name in errors (its registry name). Default: `model`.
+    fn name(&self) -> &str {
+        "model"
+    }
     /// Forward pass; `train` is true while training (models without train-only
     /// behaviour may ignore it).
     fn forward(&self, batch: &Batch, train: bool) -> PluginResult<Forward>;
@@ -353,21 +436,8 @@ pub fn predict_batched<M: TrainableModel + ?Sized>(
     for chunk in idx.chunks(bs) {
         let batch = Batch::from_trajectories(data, chunk, device, false);
         let fwd = tch::no_grad(|| model.forward(&batch, false))?;
-        let ms = fwd.modes.size();
-        if ms.len() != 4 || ms[0] != chunk.len() as i64 || ms[2] != j as i64 || ms[3] != D as i64 {
-            return Err(PluginError::runtime(format!(
-                "the model returned modes of shape {ms:?}, expected [{}, K, {j}, {D}]",
-                chunk.len()
-            )));
-        }
-        let k = ms[1] as usize;
-        if fwd.logits.size() != [chunk.len() as i64, k as i64] {
-            return Err(PluginError::runtime(format!(
-                "the model returned logits of shape {:?}, expected [{}, {k}]",
-                fwd.logits.size(),
-                chunk.len()
-            )));
-        }
+        check_output(model.name(), "inference", &fwd, chunk.len(), None, j, true)?;
+        let k = fwd.modes.size()[1] as usize;
         out.modes_per_sample = k;
         let modes = fwd
             .modes

@@ -1,5 +1,8 @@
 //! The checkpoint cache: one directory per training under the cache root, named by
-//! the hex SHA-256 of everything that affects the trained weights ([`cache_key_json`]).
+//! the hex SHA-256 of everything that affects the trained weights ([`cache_key_json`])
+//! except the code identity ([`super::code_identity`]), which is checked when the
+//! entry is loaded: an entry of the same training by other code is *stale*, reported
+//! in one line and retrained over (one entry per training, never a stale one reused).
 //!
 //! An entry `<cache>/<key>/` holds `model.safetensors`, `estimator.safetensors` (only
 //! when the estimator's joint loss was trained), `train_log.csv`, `key.json` (the key
@@ -27,7 +30,9 @@ pub(super) fn device_name(d: Device) -> String {
     }
 }
 
-/// Everything that affects the trained weights, as canonical JSON.
+/// Everything that affects the trained weights, as canonical JSON: the training (data
+/// set, specs, settings, device, seed, versions) and `code`, the identity of the code
+/// that trains them ([`super::code_identity`]).
 pub fn cache_key_json(
     dataset: &str,
     model: &PluginSpec,
@@ -35,10 +40,13 @@ pub fn cache_key_json(
     cfg: &TrainConfig,
     device: Device,
     seed: u64,
+    code: &str,
 ) -> String {
     let mut train = serde_json::to_value(cfg).unwrap_or_default();
     if let Some(m) = train.as_object_mut() {
         m.remove("cache");
+        // Where the cache is does not change what is in it.
+        m.remove("cache_dir");
         // w2 only matters when an L2 is trained; otherwise trainings that differ only
         // in w2 (or in an estimator without a joint loss) share one checkpoint.
         if estimator.is_none() {
@@ -56,14 +64,36 @@ pub fn cache_key_json(
         "train": train,
         "device": device_name(device),
         "seed": seed,
+        "code": code,
     })
     .to_string()
 }
 
-/// Hex SHA-256 of [`cache_key_json`].
+/// The training part of a key: the key without its `code` field, as canonical JSON
+/// (a key that is not a JSON object stays as it is).
+fn training_part(json: &str) -> String {
+    match serde_json::from_str::<serde_json::Value>(json) {
+        Ok(serde_json::Value::Object(mut m)) => {
+            m.remove("code");
+            serde_json::Value::Object(m).to_string()
+        }
+        _ => json.to_string(),
+    }
+}
+
+/// The `code` field of a key (empty if it has none: an entry written before the code
+/// identity was recorded).
+fn code_part(json: &str) -> String {
+    serde_json::from_str::<serde_json::Value>(json)
+        .ok()
+        .and_then(|v| v["code"].as_str().map(str::to_string))
+        .unwrap_or_default()
+}
+
+/// Hex SHA-256 of the training part of a [`cache_key_json`] (the code identity left
+/// out): the name of the training's entry.
 pub fn cache_key(json: &str) -> String {
-    let digest = Sha256::digest(json.as_bytes());
-    digest.iter().map(|b| format!("{b:02x}")).collect()
+    sha256_hex(training_part(json).as_bytes())
 }
 
 /// One training's place in the checkpoint cache: its key and, when a cache directory
@@ -72,6 +102,8 @@ pub fn cache_key(json: &str) -> String {
 pub struct CheckpointCache {
     key_json: String,
     key: String,
+    /// The code identity in the key.
+    code: String,
     /// `<cache>/<key>` (`None`: no cache directory).
     entry: Option<PathBuf>,
     /// Load a complete entry instead of training (not with `--retrain` or
@@ -91,13 +123,19 @@ impl CheckpointCache {
             reuse: use_cache && !opts.retrain,
             keep: use_cache,
             key,
+            code: code_part(&key_json),
             key_json,
         }
     }
 
-    /// Hex SHA-256 of the key.
+    /// Hex SHA-256 of the key's training part (the entry's name).
     pub fn key(&self) -> &str {
         &self.key
+    }
+
+    /// The code identity of the key.
+    pub fn code(&self) -> &str {
+        &self.code
     }
 
     /// The entry's directory, when there is a cache directory.
@@ -149,6 +187,7 @@ impl CheckpointCache {
             samples_per_second: v["samples_per_second"].as_f64().unwrap_or(f64::NAN),
             seconds: v["seconds"].as_f64().unwrap_or(f64::NAN),
             prepare_seconds: 0.0,
+            code: self.code.clone(),
         }))
     }
 
@@ -179,6 +218,13 @@ impl CheckpointCache {
                 key_file.display(),
                 self.key
             )));
+        }
+        let was = code_part(key_text.trim());
+        if was != self.code {
+            return Err(TrainError::StaleCode {
+                was,
+                now: self.code.clone(),
+            });
         }
         let names: &[&str] = if joint {
             &[MODEL_FILE, ESTIMATOR_FILE]
@@ -350,14 +396,32 @@ mod tests {
             ..Default::default()
         };
         let k = |c: &TrainConfig, e: Option<&PluginSpec>| {
-            cache_key(&cache_key_json("d", &m, e, c, Device::Cpu, 1))
+            cache_key(&cache_key_json("d", &m, e, c, Device::Cpu, 1, "c"))
         };
         assert_eq!(k(&a, None), k(&b, None));
         assert_ne!(k(&a, Some(&e)), k(&b, Some(&e)));
         assert_ne!(
-            cache_key(&cache_key_json("d", &m, None, &a, Device::Cpu, 1)),
-            cache_key(&cache_key_json("d", &m, None, &a, Device::Cpu, 2))
+            cache_key(&cache_key_json("d", &m, None, &a, Device::Cpu, 1, "c")),
+            cache_key(&cache_key_json("d", &m, None, &a, Device::Cpu, 2, "c"))
         );
+    }
+
+    /// The code identity is part of the key but not of the entry's name: another
+    /// identity finds the same entry, whose recorded code then differs.
+    #[test]
+    fn the_code_identity_is_checked_not_hashed_into_the_name() {
+        let m = PluginSpec::named("mlp");
+        let cfg = TrainConfig::default();
+        let json = |code| cache_key_json("d", &m, None, &cfg, Device::Cpu, 1, code);
+        assert!(json("abc").contains(r#""code":"abc""#), "{}", json("abc"));
+        assert_eq!(cache_key(&json("abc")), cache_key(&json("xyz")));
+        let opts = CacheOptions::default();
+        let c = CheckpointCache::new(json("abc"), &opts, true);
+        assert_eq!(
+            (c.code(), c.key()),
+            ("abc", cache_key(&json("xyz")).as_str())
+        );
+        assert_eq!(code_part("{}"), "");
     }
 
     /// The key names the optimiser and schedule by the strings of the config file (as
@@ -371,6 +435,7 @@ mod tests {
             &TrainConfig::default(),
             Device::Cpu,
             1,
+            "c",
         );
         assert!(
             json.contains(r#""optimizer":"adamw""#) && json.contains(r#""schedule":"cosine""#),

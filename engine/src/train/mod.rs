@@ -29,6 +29,7 @@
 //!   it for every other). The command that owns the process sets it once, before any
 //!   training (`cuqds::cli::run::thread_count`, applied by the engine's backend).
 mod cache;
+mod code;
 mod optim;
 mod stopping;
 
@@ -36,13 +37,16 @@ pub use cache::{
     cache_key, cache_key_json, default_cache_dir, load_store, save_store, CacheOptions,
     CheckpointCache,
 };
+pub use code::{code_files, code_identity};
 pub use optim::lr_at;
 
 use cache::device_name;
 use cuqds::config::{DeviceChoice, TrainConfig};
 use cuqds::progress::Progress;
 use cuqds_contract::{PluginError, PluginSpec, Trajectories};
-use cuqds_contract_torch::train::{derive_seed, parameter_count, Batch, JointLoss, TrainableModel};
+use cuqds_contract_torch::train::{
+    check_output, derive_seed, parameter_count, Batch, JointLoss, TrainableModel,
+};
 use optim::OptimiserSet;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -71,6 +75,13 @@ pub enum TrainError {
     },
     #[error("train.device is `cuda` but libtorch sees no CUDA device")]
     NoCuda,
+    /// A cache entry of this training written by other code (see [`code_identity`]).
+    #[error(
+        "it was trained by other code (code identity {}, now {})",
+        short(was),
+        short(now)
+    )]
+    StaleCode { was: String, now: String },
     #[error("{context}: {source}")]
     Io {
         context: String,
@@ -107,11 +118,22 @@ fn nan_or_f64<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
+/// The first 12 hex digits of a code identity (`none` for an entry without one).
+fn short(id: &str) -> &str {
+    if id.is_empty() {
+        "none"
+    } else {
+        &id[..id.len().min(12)]
+    }
+}
+
 /// What a training (or a cache hit) produced.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct TrainReport {
-    /// Hex SHA-256 of the cache key.
+    /// Hex SHA-256 of the cache key's training part (the cache entry's name).
     pub key: String,
+    /// The identity of the code that trained the weights ([`code_identity`]).
+    pub code: String,
     pub cached: bool,
     pub epochs: Vec<EpochLog>,
     /// The epoch whose weights were kept (1-based).
@@ -162,14 +184,29 @@ struct Losses {
     l2: f64,
 }
 
+/// How [`batch_loss`] checks the model's output before the loss sees it
+/// ([`check_output`]): the shapes on every batch (a mismatch would otherwise panic in
+/// libtorch), the values too where `values` (the first training batch, before the
+/// first optimisation step).
+#[derive(Clone, Copy)]
+struct OutputCheck<'a> {
+    /// The model's registry name.
+    model: &'a str,
+    stage: &'static str,
+    values: bool,
+}
+
 fn batch_loss<'j>(
     model: &dyn TrainableModel,
     joint: Option<&(dyn JointLoss + 'j)>,
     batch: &Batch,
     cfg: &TrainConfig,
-    train: bool,
+    check: OutputCheck,
 ) -> Result<Losses, TrainError> {
+    let train = check.stage == TRAINING;
     let fwd = model.forward(batch, train)?;
+    let (b, j) = (batch.len(), batch.pred_len);
+    check_output(check.model, check.stage, &fwd, b, None, j, check.values)?;
     let l1 = scalar(model.loss(batch, &fwd)?, "the model's loss L1")?;
     let mut l2v = f64::NAN;
     // Not `+=`: on tensors that is an in-place add, which would modify L1's graph.
@@ -191,9 +228,14 @@ fn batch_loss<'j>(
     })
 }
 
+/// The stage names of [`OutputCheck`].
+const TRAINING: &str = "training";
+const VALIDATION: &str = "validation";
+
 /// Mean losses over a whole split (no gradients), weighted by batch size.
 fn evaluate<'j>(
     model: &dyn TrainableModel,
+    name: &str,
     joint: Option<&(dyn JointLoss + 'j)>,
     data: &Trajectories,
     cfg: &TrainConfig,
@@ -203,7 +245,12 @@ fn evaluate<'j>(
     let (mut t, mut a, mut b, mut n) = (0.0, 0.0, 0.0, 0usize);
     for chunk in idx.chunks(cfg.batch_size.max(1) * 4) {
         let batch = Batch::from_trajectories(data, chunk, device, true);
-        let l = tch::no_grad(|| batch_loss(model, joint, &batch, cfg, false))?;
+        let check = OutputCheck {
+            model: name,
+            stage: VALIDATION,
+            values: false,
+        };
+        let l = tch::no_grad(|| batch_loss(model, joint, &batch, cfg, check))?;
         let w = chunk.len();
         t += l.total.double_value(&[]) * w as f64;
         a += l.l1 * w as f64;
@@ -233,6 +280,19 @@ impl Trainer<'_> {
     pub fn run(
         &self,
         model: &mut dyn TrainableModel,
+        joint: Option<&mut dyn JointLoss>,
+        train: &Trajectories,
+        val: &Trajectories,
+    ) -> Result<TrainReport, TrainError> {
+        self.run_as(code_identity(), model, joint, train, val)
+    }
+
+    /// [`Trainer::run`] as if the training code had the identity `code` (tests of the
+    /// cache use it to stand for an edited model).
+    pub fn run_as(
+        &self,
+        code: &str,
+        model: &mut dyn TrainableModel,
         mut joint: Option<&mut dyn JointLoss>,
         train: &Trajectories,
         val: &Trajectories,
@@ -247,7 +307,7 @@ impl Trainer<'_> {
                 j.finish()?;
             }
         }
-        let cache = self.checkpoint(joint.is_some(), device);
+        let cache = self.checkpoint(joint.is_some(), device, code);
         let (model_parameters, estimator_parameters) = parameter_counts(model, joint.as_deref());
         if let Some(mut report) = self.cached(&cache, model, joint.as_deref_mut()) {
             if let Some(j) = joint {
@@ -276,6 +336,7 @@ impl Trainer<'_> {
         let seconds = start.elapsed().as_secs_f64();
         let report = TrainReport {
             key: cache.key().to_string(),
+            code: cache.code().to_string(),
             cached: false,
             samples_per_second: (train.len() * epochs.len()) as f64 / seconds.max(1e-9),
             epochs,
@@ -293,7 +354,7 @@ impl Trainer<'_> {
 
     /// This training's place in the checkpoint cache; `trains_l2`: the estimator's
     /// joint loss takes part (its spec then enters the key).
-    fn checkpoint(&self, trains_l2: bool, device: Device) -> CheckpointCache {
+    fn checkpoint(&self, trains_l2: bool, device: Device, code: &str) -> CheckpointCache {
         let key_json = cache_key_json(
             self.dataset,
             self.model_spec,
@@ -301,6 +362,7 @@ impl Trainer<'_> {
             self.cfg,
             device,
             self.seed,
+            code,
         );
         CheckpointCache::new(key_json, self.cache, self.cfg.cache)
     }
@@ -322,6 +384,13 @@ impl Trainer<'_> {
                 Some(report)
             }
             Ok(None) => None,
+            Err(e @ TrainError::StaleCode { .. }) => {
+                self.progress.note(format!(
+                    "{} retraining: the cached checkpoint {dir} is stale ({e})",
+                    self.tag
+                ));
+                None
+            }
             Err(e) => {
                 self.progress.note(format!(
                     "{} ignoring the cached checkpoint {dir} ({e}); training",
@@ -408,8 +477,9 @@ impl Fit<'_, '_> {
             opts.set_lr(lr);
             order.shuffle(&mut rng);
             let sums = self.epoch(&mut opts, train, &order, epoch)?;
+            let name = &self.trainer.model_spec.name;
             let (val_loss, val_l1, val_l2) =
-                evaluate(self.model, self.joint, val, cfg, self.device)?;
+                evaluate(self.model, name, self.joint, val, cfg, self.device)?;
             let n = sums.seen.max(1) as f64;
             let row = EpochLog {
                 epoch: epoch + 1,
@@ -460,7 +530,12 @@ impl Fit<'_, '_> {
         let mut sums = EpochSums::default();
         for (bi, chunk) in order.chunks(bs).enumerate() {
             let batch = Batch::from_trajectories(train, chunk, self.device, true);
-            let l = batch_loss(self.model, self.joint, &batch, cfg, true)?;
+            let check = OutputCheck {
+                model: &self.trainer.model_spec.name,
+                stage: TRAINING,
+                values: epoch == 0 && bi == 0,
+            };
+            let l = batch_loss(self.model, self.joint, &batch, cfg, check)?;
             let lv = l.total.double_value(&[]);
             if !lv.is_finite() {
                 bar.finish_and_clear();

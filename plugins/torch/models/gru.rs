@@ -22,125 +22,92 @@
 //! velocities are corrections to constant velocity and the output layer starts at
 //! zero, so every mode starts at constant velocity plus its anchor. At the defaults
 //! (`hidden: 64`, K = 6) it has **32,018** parameters (independent of L and J).
-use super::nets::{self, Core, Norm, Prior};
-use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories};
-use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
-use cuqds_contract_torch::TorchModel;
+//! Normalisation, anchors and the plugin scaffolding come from `network::Model`; the
+//! output stage is this file's own (`HEADS = false`, `decode`).
+use super::nets;
+use super::network::{Dims, Input, Network, Shared};
+use cuqds_contract::{Checker, PluginResult};
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, RNN};
 use tch::{Kind, Tensor};
 
-pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary:
-        "GRU encoder-decoder over the history, K decoded modes and a mode classifier (trained)",
-    defaults: defaults::<Params>,
-    build: |raw, ctx| {
-        let p: Params = ctx.params(raw)?;
-        let mut c = ctx.checker();
-        c.at_least("modes", p.modes, 1);
-        c.at_least("hidden", p.hidden, 1);
-        c.finish()?;
-        Ok(Box::new(Gru::new(p, derive_seed(ctx.seed, "model"))))
-    },
-};
+crate::network_plugin!(Gru);
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(default)]
 pub struct Params {
-    /// K, the number of modes.
-    pub modes: usize,
     /// Hidden size of encoder and decoder.
     pub hidden: usize,
 }
 
 impl Default for Params {
     fn default() -> Self {
-        Self {
-            modes: 6,
-            hidden: 64,
-        }
+        Self { hidden: 64 }
     }
 }
 
-struct Net {
-    norm: Norm,
-    prior: Prior,
+pub struct Gru {
     encoder: nn::GRU,
     decoder: nn::GRU,
     init: nn::Linear,
     out: nn::Linear,
     logits: nn::Linear,
-    pred_len: usize,
+    hidden: i64,
 }
 
-pub struct Gru {
-    p: Params,
-    core: Core<Net>,
-}
+impl Network for Gru {
+    type Params = Params;
+    const SUMMARY: &'static str =
+        "GRU encoder-decoder over the history, K decoded modes and a mode classifier (trained)";
+    const HEADS: bool = false;
 
-impl Gru {
-    pub fn new(p: Params, seed: u64) -> Self {
-        Self {
-            p,
-            core: Core::new("gru", seed),
-        }
+    fn check(p: &Params, c: &mut Checker) {
+        c.at_least("hidden", p.hidden, 1);
     }
-}
-
-impl TrainableModel for Gru {
-    nets::core_var_store!();
-    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        let seed = self.core.seed();
-        let net = self.core.build_once(|root| {
-            let (h, k) = (self.p.hidden as i64, self.p.modes as i64);
-            let cfg = nn::RNNConfig {
-                batch_first: true,
-                ..Default::default()
-            };
-            Net {
-                norm: Norm::new(&root / "norm"),
-                prior: Prior::new(&root / "anchors", self.p.modes, train.pred_len),
-                encoder: nn::gru(&root / "encoder", 4, h, cfg),
-                decoder: nn::gru(&root / "decoder", 3, h, cfg),
-                init: nn::linear(&root / "init", h, h, Default::default()),
-                out: nn::linear(&root / "out", h, k * 2, nets::zero_init()),
-                logits: nn::linear(&root / "logits", h, k, Default::default()),
-                pred_len: train.pred_len,
-            }
-        });
-        nets::fit_scales_and_anchors(&net.norm, &net.prior, train, seed)
+    fn build(p: &Params, root: &nn::Path, dims: &Dims) -> (Self, i64) {
+        let (h, k) = (p.hidden as i64, dims.modes as i64);
+        let cfg = nn::RNNConfig {
+            batch_first: true,
+            ..Default::default()
+        };
+        let net = Gru {
+            encoder: nn::gru(root / "encoder", Dims::STEP_FEATURES, h, cfg),
+            decoder: nn::gru(root / "decoder", 3, h, cfg),
+            init: nn::linear(root / "init", h, h, Default::default()),
+            out: nn::linear(root / "out", h, k * 2, nets::zero_init()),
+            logits: nn::linear(root / "logits", h, k, Default::default()),
+            hidden: h,
+        };
+        (net, h)
     }
-    fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.core.net()?;
-        nets::check_pred_len(batch, net.pred_len as i64, "gru")?;
-        let (h, k) = (self.p.hidden as i64, self.p.modes as i64);
-        let (rel, last) = net.norm.input(batch);
-        let b = rel.size()[0];
-        let feats = nets::step_features(&rel);
+    fn encode(&self, x: &Input) -> Tensor {
         // The state is built on the input's device (nn::GRU remembers the device it
         // was created on, which is the CPU before the trainer moves the var store).
-        let zero = Tensor::zeros([1, b, h], (Kind::Float, rel.device()));
-        let (_, state) = net.encoder.seq_init(&feats, &nn::GRUState(zero));
-        let enc = state.value().squeeze_dim(0); // [B, h]
-        let logits = net.logits.forward(&enc);
-        let s0 = nn::GRUState(net.init.forward(&enc).tanh().unsqueeze(0));
-        let j = net.pred_len as i64;
-        let dev = rel.device();
+        let zero = Tensor::zeros([1, x.len(), self.hidden], (Kind::Float, x.rel.device()));
+        let (_, state) = self.encoder.seq_init(&x.steps(), &nn::GRUState(zero));
+        state.value().squeeze_dim(0) // [B, h]
+    }
+    fn decode(&self, enc: &Tensor, x: &Input, s: &Shared) -> PluginResult<(Tensor, Tensor)> {
+        let (b, k) = (x.len(), s.dims.modes as i64);
+        let logits = self.logits.forward(enc);
+        let s0 = nn::GRUState(self.init.forward(enc).tanh().unsqueeze(0));
+        let j = s.dims.pred_len as i64;
+        let dev = x.rel.device();
         // Decoder input per step: the (scaled) constant-velocity estimate and the
         // normalised time t/J. One fused GRU call over the J steps.
-        let v0 = nets::cv_prior(&rel, 1); // [B, 1, 2] scaled velocity
+        let v0 = nets::cv_prior(&x.rel, 1); // [B, 1, 2] scaled velocity
         let time = (Tensor::arange_start(1, j + 1, (Kind::Float, dev)) / j as f64)
             .view([1, j, 1])
             .expand([b, j, 1], false);
-        let gain = nets::velocity_gain(rel.size()[1]);
+        let gain = nets::velocity_gain(x.rel.size()[1]);
         let inp = Tensor::cat(&[(&v0 * gain).expand([b, j, 2], false), time], 2);
-        let (out, _) = net.decoder.seq_init(&inp, &s0); // [B, J, h]
-                                                        // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
-                                                        // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
-                                                        // add and its own backward): the bench against PyTorch measured the
-                                                        // difference on this, the largest linear layer of the model.
+        let (out, _) = self.decoder.seq_init(&inp, &s0); // [B, J, h]
+                                                         // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
+                                                         // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
+                                                         // add and its own backward): the bench against PyTorch measured the
+                                                         // difference on this, the largest linear layer of the model.
         let corr = out
-            .linear(&net.out.ws, net.out.bs.as_ref())
+            .linear(&self.out.ws, self.out.bs.as_ref())
             .view([b, j, k, 2])
             .permute([0, 2, 1, 3]); // [B, K, J, 2]
                                     // The corrections are integrated over J steps, so a unit of output moves the
@@ -148,27 +115,10 @@ impl TrainableModel for Gru {
                                     // gives Adam's absolute step the same reach as in the other models (without
                                     // it training diverged after two epochs at lr 0.002).
         let vel = v0.unsqueeze(1) + corr / j as f64;
-        let pos = vel.cumsum(2, Kind::Float) * &net.norm.hist
-            + net.prior.offsets(&net.norm)
-            + last.unsqueeze(1);
-        Ok(Forward {
-            modes: pos,
-            logits,
-            encoding: Some(enc),
-        })
-    }
-}
-
-impl BaseModel for Gru {
-    fn modes(&self) -> usize {
-        self.p.modes
-    }
-    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
-        self.predict_batched(data, 4096)
-    }
-}
-impl TorchModel for Gru {
-    fn trainable(&mut self) -> Option<&mut dyn TrainableModel> {
-        Some(self)
+        let prior = s.prior.as_ref().ok_or_else(|| nets::unprepared("gru"))?;
+        let pos = vel.cumsum(2, Kind::Float) * &s.norm.hist
+            + prior.offsets(&s.norm)
+            + x.last.unsqueeze(1);
+        Ok((pos, logits))
     }
 }

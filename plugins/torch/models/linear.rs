@@ -31,36 +31,23 @@
 //! `fine_tune: true` the closed-form fit is the starting point of gradient training
 //! with L1 + `ridge · ΣW²` (and the estimator's joint loss); by default the model is
 //! frozen after the fit and only a joint estimator loss is trained. At the defaults
-//! (K = 6) and L = 20, J = 30 it has **15,006** parameters.
-use super::nets::{self, Core, Norm};
-use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
-use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
-use cuqds_contract_torch::TorchModel;
+//! (K = 6) and L = 20, J = 30 it has **15,006** parameters. Built on `network::Model`
+//! without the prior: the encoding is the flattened history itself, and the shared
+//! heads are the two affine maps (their initial values are replaced by the fit).
+use super::nets::{self, Heads, Norm};
+use super::network::{Dims, Input, Network, Shared};
+use cuqds_contract::{Checker, PluginResult, Trajectories, D};
+use cuqds_contract_torch::train::derive_seed;
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module};
-use tch::{Kind, Tensor};
+use tch::{nn, Kind, Tensor};
 
 type Res<T> = PluginResult<T>;
 
-pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary:
-        "ridge regression from the flattened history to K futures, with mode logits (closed form)",
-    defaults: defaults::<Params>,
-    build: |raw, ctx| {
-        let p: Params = ctx.params(raw)?;
-        let mut c = ctx.checker();
-        c.at_least("modes", p.modes, 1);
-        c.non_negative("ridge", p.ridge);
-        c.finish()?;
-        Ok(Box::new(Linear::new(p, derive_seed(ctx.seed, "model"))))
-    },
-};
+crate::network_plugin!(Linear);
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(default)]
 pub struct Params {
-    /// K, the number of modes.
-    pub modes: usize,
     /// λ of the ridge penalty λ‖W‖² (normalised units; also the LDA covariance
     /// regulariser, and the weight of `ridge · ΣW²` added to L1 when fine-tuning).
     pub ridge: f64,
@@ -73,7 +60,6 @@ pub struct Params {
 impl Default for Params {
     fn default() -> Self {
         Self {
-            modes: 6,
             ridge: 1e-4,
             iterations: 20,
             fine_tune: false,
@@ -81,102 +67,44 @@ impl Default for Params {
     }
 }
 
-struct Net {
-    norm: Norm,
-    modes: nn::Linear,
-    logits: nn::Linear,
-    obs_len: usize,
-    pred_len: usize,
-}
-
+/// No layers of its own: the heads read the flattened history.
 pub struct Linear {
     p: Params,
-    core: Core<Net>,
 }
 
-impl Linear {
-    pub fn new(p: Params, seed: u64) -> Self {
-        Self {
-            p,
-            core: Core::new("linear", seed),
-        }
-    }
-}
+impl Network for Linear {
+    type Params = Params;
+    const SUMMARY: &'static str =
+        "ridge regression from the flattened history to K futures, with mode logits (closed form)";
+    const PRIOR: bool = false;
 
-impl TrainableModel for Linear {
-    nets::core_var_store!();
-    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        let net = self.core.build_once(|root| {
-            let (l, j, k) = (train.obs_len, train.pred_len, self.p.modes as i64);
-            let inp = (l * D) as i64;
-            Net {
-                norm: Norm::new(&root / "norm"),
-                modes: nn::linear(&root / "modes", inp, k * (j * D) as i64, Default::default()),
-                logits: nn::linear(&root / "logits", inp, k, Default::default()),
-                obs_len: l,
-                pred_len: j,
-            }
-        });
-        net.norm.fit(train)
+    fn check(p: &Params, c: &mut Checker) {
+        c.non_negative("ridge", p.ridge);
     }
-    fn initialise(&mut self, train: &Trajectories) -> PluginResult<()> {
-        let net = self.core.net()?;
-        let fit = closed_form(
-            train,
-            &net.norm,
-            &self.p,
-            derive_seed(self.core.seed(), "kmeans"),
-        )?;
-        fit.store(net);
+    fn build(p: &Params, _root: &nn::Path, dims: &Dims) -> (Self, i64) {
+        (Linear { p: p.clone() }, dims.flat())
+    }
+    fn encode(&self, x: &Input) -> Tensor {
+        x.flat()
+    }
+    fn penalty(&self, s: &Shared) -> Option<Tensor> {
+        let h = s.heads.as_ref()?;
+        let penalty = h.modes.ws.square().sum(Kind::Float) + h.logits.ws.square().sum(Kind::Float);
+        Some(penalty * self.p.ridge)
+    }
+    fn initialise(&self, s: &Shared, train: &Trajectories, seed: u64) -> PluginResult<()> {
+        let heads = s.heads.as_ref().ok_or_else(|| nets::unprepared("linear"))?;
+        let k = s.dims.modes;
+        let fit = closed_form(train, &s.norm, &self.p, k, derive_seed(seed, "kmeans"))?;
+        fit.store(heads);
         Ok(())
     }
-    fn trains(&self) -> bool {
-        self.p.fine_tune
-    }
-    fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.core.net()?;
-        nets::check_pred_len(batch, net.pred_len as i64, "linear")?;
-        let (rel, last) = net.norm.input(batch);
-        let b = rel.size()[0];
-        let x = rel.view([b, (net.obs_len * D) as i64]);
-        let k = self.p.modes as i64;
-        let modes = net
-            .modes
-            .forward(&x)
-            .view([b, k, net.pred_len as i64, D as i64]);
-        Ok(Forward {
-            modes: net.norm.output(&modes, &last),
-            logits: net.logits.forward(&x),
-            encoding: Some(x),
-        })
-    }
-    fn loss(&self, batch: &Batch, fwd: &Forward) -> PluginResult<Tensor> {
-        let net = self.core.net()?;
-        let future = batch.future.as_ref().ok_or_else(|| {
-            cuqds_contract::PluginError::runtime("a training batch without futures")
-        })?;
-        let l1 = cuqds_contract_torch::train::multimodal_loss(fwd, future);
-        let penalty =
-            net.modes.ws.square().sum(Kind::Float) + net.logits.ws.square().sum(Kind::Float);
-        Ok(l1 + penalty * self.p.ridge)
+    fn trains(p: &Params) -> bool {
+        p.fine_tune
     }
 }
 
-impl BaseModel for Linear {
-    fn modes(&self) -> usize {
-        self.p.modes
-    }
-    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
-        self.predict_batched(data, 4096)
-    }
-}
-impl TorchModel for Linear {
-    fn trainable(&mut self) -> Option<&mut dyn TrainableModel> {
-        Some(self)
-    }
-}
-
-/// The closed-form solution, in the layout of [`Net`]'s two linear layers.
+/// The closed-form solution, in the layout of the two linear layers of [`Heads`].
 struct Fit {
     /// `[K·J·2, 2L]` and `[K·J·2]`.
     modes_w: Tensor,
@@ -187,7 +115,7 @@ struct Fit {
 }
 
 impl Fit {
-    fn store(self, net: &Net) {
+    fn store(self, net: &Heads) {
         tch::no_grad(|| {
             let put = |dst: &Tensor, src: &Tensor| {
                 dst.shallow_clone()
@@ -265,7 +193,7 @@ fn solve_spd(a: &Tensor, b: &Tensor) -> Res<Tensor> {
 }
 
 /// Steps 1-3 of the module docs.
-fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<Fit> {
+fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, k: usize, seed: u64) -> Res<Fit> {
     if train.is_empty() {
         return Err(cuqds_contract::PluginError::runtime(
             "linear: the training split is empty",
@@ -273,24 +201,24 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
     }
     let (x, y) = design(train, norm);
     let (n, dx, dy) = (x.size()[0], x.size()[1], y.size()[1]);
-    let k = p.modes as i64;
+    let (modes, k) = (k, k as i64);
     let (w0, b0) = ridge(&x, &y, p.ridge)?;
-    let mut slopes: Vec<Tensor> = (0..p.modes).map(|_| w0.shallow_clone()).collect();
-    let mut icepts: Vec<Tensor> = (0..p.modes).map(|_| b0.shallow_clone()).collect();
+    let mut slopes: Vec<Tensor> = (0..modes).map(|_| w0.shallow_clone()).collect();
+    let mut icepts: Vec<Tensor> = (0..modes).map(|_| b0.shallow_clone()).collect();
     let mut assign: Vec<i64> = vec![0; n as usize];
     if k > 1 {
         // The k-means start only needs the residuals' shape: a strided subset.
         let sub = Tensor::from_slice(&nets::strided_rows(n as usize, nets::KMEANS_SAMPLES));
         let resid = y.index_select(0, &sub) - x.index_select(0, &sub).matmul(&w0) - &b0;
         let r = Vec::<f64>::try_from(resid.flatten(0, -1)).map_err(tch_err)?;
-        let c = nets::kmeans(&r, dy as usize, p.modes, seed, 30);
+        let c = nets::kmeans(&r, dy as usize, modes, seed, 30);
         let ct = Tensor::from_slice(&c).view([k, dy]);
         for (m, b) in icepts.iter_mut().enumerate() {
             *b = &b0 + ct.get(m as i64);
         }
         assign = winners(&x, &y, &slopes, &icepts)?;
         for _ in 0..p.iterations {
-            for (m, rows) in members(&assign, p.modes).into_iter().enumerate() {
+            for (m, rows) in members(&assign, modes).into_iter().enumerate() {
                 // A mode without samples keeps its map (it may win samples back).
                 if !rows.is_empty() {
                     let rows = Tensor::from_slice(&rows);
@@ -309,7 +237,7 @@ fn closed_form(train: &Trajectories, norm: &Norm, p: &Params, seed: u64) -> Res<
             }
         }
     }
-    let (logits_w, logits_b) = lda(&x, &assign, p.modes, p.ridge)?;
+    let (logits_w, logits_b) = lda(&x, &assign, modes, p.ridge)?;
     let modes_w = Tensor::cat(
         &slopes.iter().map(|s| s.transpose(0, 1)).collect::<Vec<_>>(),
         0,

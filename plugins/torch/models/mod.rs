@@ -4,6 +4,10 @@ use cuqds_contract_torch::TorchModel;
 /// Layers and normalisation shared by the trained models (not a plugin).
 pub mod nets;
 
+/// A model is its network: the helper every gradient-trained model is built on (not a
+/// plugin).
+pub mod network;
+
 cuqds_contract::registry!(pub static MODELS: "model", dyn TorchModel = [
     constant_velocity,
     linear,

@@ -262,6 +262,10 @@ impl<N> Core<N> {
     pub fn seed(&self) -> u64 {
         self.seed
     }
+    /// The model's YAML name.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
     /// The layers; built by `build(root of the var store)` inside [`seeded`] on the
     /// first call, returned as they are afterwards.
     pub fn build_once(&mut self, build: impl FnOnce(nn::Path) -> N) -> &N {

@@ -507,7 +507,7 @@ impl TorchExport {
         let dev = self.vs.device();
         let k = self.p.modes;
         cuqds_contract_torch::train::check_dummy_batch(
-            "torch_export model",
+            "torch_export",
             obs_len,
             pred_len,
             k,
@@ -518,6 +518,9 @@ impl TorchExport {
 }
 
 impl TrainableModel for TorchExport {
+    fn name(&self) -> &str {
+        "torch_export"
+    }
     fn var_store(&self) -> &nn::VarStore {
         &self.vs
     }
@@ -555,7 +558,7 @@ impl TrainableModel for TorchExport {
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
         let (modes, logits) = self.call(batch)?;
-        Forward::checked("torch_export model", modes, logits, batch, self.p.modes)
+        Forward::checked("torch_export", modes, logits, batch, self.p.modes)
     }
     fn trains(&self) -> bool {
         false

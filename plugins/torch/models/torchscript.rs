@@ -164,7 +164,7 @@ impl TorchScript {
         let dev = self.loaded.vs.device();
         let k = self.p.modes;
         cuqds_contract_torch::train::check_dummy_batch(
-            "TorchScript model",
+            "torchscript",
             obs_len,
             pred_len,
             k,
@@ -184,6 +184,9 @@ fn describe(v: &IValue) -> String {
 }
 
 impl TrainableModel for TorchScript {
+    fn name(&self) -> &str {
+        "torchscript"
+    }
     fn var_store(&self) -> &nn::VarStore {
         &self.loaded.vs
     }
@@ -209,7 +212,7 @@ impl TrainableModel for TorchScript {
     }
     fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
         let (modes, logits) = self.call(batch)?;
-        Forward::checked("TorchScript model", modes, logits, batch, self.p.modes)
+        Forward::checked("torchscript", modes, logits, batch, self.p.modes)
     }
     fn trains(&self) -> bool {
         self.p.trainable

@@ -21,45 +21,19 @@
 //! The "no neighbour" token keeps the softmax defined for agents without neighbours.
 //! No dropout (training stays a deterministic function of the seed). At the defaults
 //! (`dim: 32`, `heads: 2`, `layers: 1`, K = 6) and L = 20, J = 30 it has **47,566**
-//! parameters (the neighbour branch included, used or not).
-use super::nets::{self, Core, Heads, Norm, Prior};
-use cuqds_contract::{defaults, BaseModel, Plugin, PluginResult, Predictions, Trajectories, D};
-use cuqds_contract_torch::train::{derive_seed, Batch, Forward, TrainableModel};
-use cuqds_contract_torch::TorchModel;
+//! parameters (the neighbour branch included, used or not). Normalisation, prior,
+//! heads and the plugin scaffolding come from `network::Model`.
+use super::network::{Dims, Input, Network};
+use cuqds_contract::{Checker, D};
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-pub const PLUGIN: Plugin<dyn TorchModel> = Plugin {
-    summary:
-        "temporal self-attention over the history + agent-to-neighbour attention, K modes (trained)",
-    defaults: defaults::<Params>,
-    build: |raw, ctx| {
-        let p: Params = ctx.params(raw)?;
-        let mut c = ctx.checker();
-        c.at_least("modes", p.modes, 1);
-        c.at_least("heads", p.heads, 1);
-        c.at_least("layers", p.layers, 1);
-        c.at_least("dim", p.dim, 1);
-        c.require(
-            "dim",
-            p.heads > 0 && p.dim.is_multiple_of(p.heads),
-            "a multiple of `heads`",
-            p.dim,
-        );
-        c.finish()?;
-        Ok(Box::new(Transformer::new(
-            p,
-            derive_seed(ctx.seed, "model"),
-        )))
-    },
-};
+crate::network_plugin!(Transformer);
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(default)]
 pub struct Params {
-    /// K, the number of modes.
-    pub modes: usize,
     /// Model width d.
     pub dim: usize,
     /// Attention heads (d must be a multiple).
@@ -71,7 +45,6 @@ pub struct Params {
 impl Default for Params {
     fn default() -> Self {
         Self {
-            modes: 6,
             dim: 32,
             heads: 2,
             layers: 1,
@@ -131,9 +104,7 @@ struct Layer {
     ln2: nn::LayerNorm,
 }
 
-struct Net {
-    norm: Norm,
-    prior: Prior,
+pub struct Transformer {
     embed: nn::Linear,
     pos: Tensor,
     layers: Vec<Layer>,
@@ -142,106 +113,91 @@ struct Net {
     null: Tensor,
     nb_att: Attention,
     nb_ln: nn::LayerNorm,
-    heads: Heads,
-    obs_len: usize,
 }
 
-pub struct Transformer {
-    p: Params,
-    core: Core<Net>,
+/// A learned token initialised as N(0, 0.02²).
+fn token(root: &nn::Path, name: &str, shape: &[i64]) -> Tensor {
+    let init = nn::Init::Randn {
+        mean: 0.0,
+        stdev: 0.02,
+    };
+    root.var(name, shape, init)
 }
 
-impl Transformer {
-    pub fn new(p: Params, seed: u64) -> Self {
-        Self {
-            p,
-            core: Core::new("transformer", seed),
-        }
+impl Network for Transformer {
+    type Params = Params;
+    const SUMMARY: &'static str =
+        "temporal self-attention over the history + agent-to-neighbour attention, K modes (trained)";
+    const PREDICT_BATCH: usize = 2048;
+
+    fn check(p: &Params, c: &mut Checker) {
+        c.at_least("heads", p.heads, 1);
+        c.at_least("layers", p.layers, 1);
+        c.at_least("dim", p.dim, 1);
+        c.require(
+            "dim",
+            p.heads > 0 && p.dim.is_multiple_of(p.heads),
+            "a multiple of `heads`",
+            p.dim,
+        );
     }
-}
-
-impl TrainableModel for Transformer {
-    nets::core_var_store!();
-    fn prepare(&mut self, train: &Trajectories) -> PluginResult<()> {
-        let seed = self.core.seed();
-        let net = self.core.build_once(|root| {
-            let (d, h) = (self.p.dim as i64, self.p.heads as i64);
-            let l = train.obs_len;
-            let p = &self.p;
-            {
-                let ln = |path: nn::Path| nn::layer_norm(path, vec![d], Default::default());
-                Net {
-                    norm: Norm::new(&root / "norm"),
-                    prior: Prior::new(&root / "anchors", p.modes, train.pred_len),
-                    embed: nn::linear(&root / "embed", 4, d, Default::default()),
-                    pos: root.var(
-                        "pos",
-                        &[l as i64, d],
-                        nn::Init::Randn {
-                            mean: 0.0,
-                            stdev: 0.02,
-                        },
-                    ),
-                    layers: (0..p.layers)
-                        .map(|i| {
-                            let lp = &root / format!("layer{i}");
-                            Layer {
-                                att: Attention::new(&lp / "att", d, h),
-                                ln1: ln(&lp / "ln1"),
-                                ff1: nn::linear(&lp / "ff1", d, 2 * d, Default::default()),
-                                ff2: nn::linear(&lp / "ff2", 2 * d, d, Default::default()),
-                                ln2: ln(&lp / "ln2"),
-                            }
-                        })
-                        .collect(),
-                    readout: nn::linear(&root / "readout", l as i64 * d, d, Default::default()),
-                    nb_embed: nn::linear(&root / "nb_embed", (l * D) as i64, d, Default::default()),
-                    null: root.var(
-                        "nb_null",
-                        &[1, 1, d],
-                        nn::Init::Randn {
-                            mean: 0.0,
-                            stdev: 0.02,
-                        },
-                    ),
-                    nb_att: Attention::new(&root / "nb_att", d, h),
-                    nb_ln: ln(&root / "nb_ln"),
-                    heads: Heads::new(&root / "heads", d, p.modes, train.pred_len),
-                    obs_len: l,
+    fn build(p: &Params, root: &nn::Path, dims: &Dims) -> (Self, i64) {
+        let (d, h) = (p.dim as i64, p.heads as i64);
+        let l = dims.obs_len as i64;
+        let ln = |path: nn::Path| nn::layer_norm(path, vec![d], Default::default());
+        let lin = |name: &str, i: i64, o: i64| nn::linear(root / name, i, o, Default::default());
+        let embed = lin("embed", Dims::STEP_FEATURES, d);
+        let pos = token(root, "pos", &[l, d]);
+        let layers = (0..p.layers)
+            .map(|i| {
+                let lp = root / format!("layer{i}");
+                Layer {
+                    att: Attention::new(&lp / "att", d, h),
+                    ln1: ln(&lp / "ln1"),
+                    ff1: nn::linear(&lp / "ff1", d, 2 * d, Default::default()),
+                    ff2: nn::linear(&lp / "ff2", 2 * d, d, Default::default()),
+                    ln2: ln(&lp / "ln2"),
                 }
-            }
-        });
-        nets::fit_scales_and_anchors(&net.norm, &net.prior, train, seed)
+            })
+            .collect();
+        let net = Transformer {
+            embed,
+            pos,
+            layers,
+            readout: lin("readout", l * d, d),
+            nb_embed: lin("nb_embed", dims.flat(), d),
+            null: token(root, "nb_null", &[1, 1, d]),
+            nb_att: Attention::new(root / "nb_att", d, h),
+            nb_ln: ln(root / "nb_ln"),
+        };
+        (net, d)
     }
-    fn forward(&self, batch: &Batch, _train: bool) -> PluginResult<Forward> {
-        let net = self.core.net()?;
-        nets::check_pred_len(batch, net.heads.j, "transformer")?;
-        let (rel, last) = net.norm.input(batch);
-        let b = rel.size()[0];
-        let mut x = net.embed.forward(&nets::step_features(&rel)) + &net.pos;
-        for layer in &net.layers {
-            x = layer.ln1.forward(&(&x + layer.att.apply(&x, &x, None)));
-            let ff = layer.ff2.forward(&layer.ff1.forward(&x).relu());
-            x = layer.ln2.forward(&(&x + ff));
+    fn encode(&self, x: &Input) -> Tensor {
+        let b = x.len();
+        let mut t = self.embed.forward(&x.steps()) + &self.pos;
+        for layer in &self.layers {
+            t = layer.ln1.forward(&(&t + layer.att.apply(&t, &t, None)));
+            let ff = layer.ff2.forward(&layer.ff1.forward(&t).relu());
+            t = layer.ln2.forward(&(&t + ff));
         }
         // The agent token: the last step's token plus a learned linear readout of all
         // L tokens. The last token alone summarises the others by one softmax average
         // per head, a convex combination that cannot express differences between
         // steps (accelerations, turning); measured, it stayed at the loss of the
         // prior however wide or deep the encoder (dim 64, 2 layers included).
-        let flat = x.view([b, -1]);
-        let mut agent = (x.select(1, -1) + net.readout.forward(&flat)).unsqueeze(1); // [B, 1, d]
+        let flat = t.view([b, -1]);
+        let agent = (t.select(1, -1) + self.readout.forward(&flat)).unsqueeze(1); // [B, 1, d]
         let d = agent.size()[2];
-        let null = net.null.expand([b, 1, d], false);
-        let (keys, mask) = match (&batch.neighbours, &batch.neighbour_mask) {
+        let null = self.null.expand([b, 1, d], false);
+        let (keys, mask) = match (&x.batch.neighbours, &x.batch.neighbour_mask) {
             (Some(nb), Some(m)) if nb.size()[1] > 0 => {
-                let mm = nb.size()[1];
-                let rel_nb = (nb - last.unsqueeze(1)) / &net.norm.hist; // [B, M, L, 2]
-                let tok = net
+                let (mm, l) = (nb.size()[1], nb.size()[2]);
+                let rel_nb = (nb - x.last.unsqueeze(1)) / &x.norm.hist; // [B, M, L, 2]
+                let tok = self
                     .nb_embed
-                    .forward(&rel_nb.view([b, mm, (net.obs_len * D) as i64]))
+                    .forward(&rel_nb.view([b, mm, l * D as i64]))
                     .relu();
-                let keep = Tensor::ones([b, 1], (Kind::Bool, rel.device()));
+                let keep = Tensor::ones([b, 1], (Kind::Bool, x.rel.device()));
                 (
                     Tensor::cat(&[null, tok], 1),
                     Some(Tensor::cat(&[keep, m.shallow_clone()], 1)),
@@ -249,29 +205,9 @@ impl TrainableModel for Transformer {
             }
             _ => (null, None),
         };
-        agent = net
+        let agent = self
             .nb_ln
-            .forward(&(&agent + net.nb_att.apply(&agent, &keys, mask.as_ref())));
-        let enc = agent.squeeze_dim(1);
-        let (modes, logits) = net.heads.apply(&enc);
-        Ok(Forward {
-            modes: net.prior.apply(&modes, batch, &net.norm),
-            logits,
-            encoding: Some(enc),
-        })
-    }
-}
-
-impl BaseModel for Transformer {
-    fn modes(&self) -> usize {
-        self.p.modes
-    }
-    fn predict(&self, data: &Trajectories) -> PluginResult<Predictions> {
-        self.predict_batched(data, 2048)
-    }
-}
-impl TorchModel for Transformer {
-    fn trainable(&mut self) -> Option<&mut dyn TrainableModel> {
-        Some(self)
+            .forward(&(&agent + self.nb_att.apply(&agent, &keys, mask.as_ref())));
+        agent.squeeze_dim(1)
     }
 }
