@@ -98,6 +98,7 @@ pub mod untrainable {
     impl Network for Untrainable {
         type Params = NoParams;
         const SUMMARY: &'static str = "broken: outputs ignore the weights";
+        const HEADS: bool = false;
         fn build(_: &NoParams, root: &nn::Path, d: &Dims) -> (Self, i64) {
             (
                 Self {

@@ -27,9 +27,10 @@
 //! The binary has its own small test runner (`harness = false`): the checks are
 //! driven by the registry at run time, one case per model, and a filter selects cases
 //! by substring as libtest's does. The case `broken_models_fail_the_suite` runs the
-//! suite over a test-only registry of deliberately broken models (`models/broken.rs`)
+//! suite over a test-only registry of deliberately broken models (`broken.rs` next to this file)
 //! and asserts that each fails the check it breaks.
 mod broken;
+#[path = "../common/mod.rs"]
 mod common;
 
 // The worked example of docs/models.md, registered exactly as a shipped model is (its
@@ -143,7 +144,8 @@ fn check_predictions(
         .map_err(|e| e.to_string())?;
     for (i, row) in p.probs.chunks(k.max(1)).enumerate() {
         let sum: f64 = row.iter().sum();
-        if !(sum > 0.0) {
+        // NaN fails too.
+        if sum.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             return Err(format!("sample {i}: probabilities {row:?} sum to {sum}"));
         }
     }
@@ -264,7 +266,8 @@ fn loss_falls(registry: &Registry<dyn TorchModel>, name: &str, data: &Splits, ou
             .push("training: not trained by gradient (fitted, frozen or analytic)".into()),
         Some(epochs) => {
             let (first, last) = (epochs[0].val_loss, epochs[epochs.len() - 1].val_loss);
-            if !(last < first) {
+            // A NaN loss fails too.
+            if last.partial_cmp(&first) != Some(std::cmp::Ordering::Less) {
                 out.fail(
                     "training",
                     format!("the validation loss did not fall in 4 epochs: {first} -> {last}"),

@@ -2,9 +2,10 @@
 //! and model quality, one module per topic under `engine/tests/training/` (one test
 //! binary: each costs a link with libtorch). The per-model checks (shapes,
 //! determinism, loss reduction, checkpoint round trip, parameter counts) are the model
-//! suite, `engine/tests/models.rs`.
+//! suite, `engine/tests/models/main.rs`.
 //!
 //! Everything runs at one libtorch thread on small synthetic data (1–2 epochs).
+#[path = "../common/mod.rs"]
 mod common;
 
 mod cache;
@@ -18,6 +19,7 @@ use cuqds::config::{self, Optimizer, TrainConfig};
 use cuqds::pipeline::{self, CellResult, CellSink, RunOptions, StepColumns};
 use cuqds_contract::{BaseModel, PluginResult, PluginSpec, Splits};
 use cuqds_contract_torch::train::{Batch, Forward, JointLoss, TrainableModel};
+use cuqds_contract_torch::TorchModel;
 use cuqds_engine::train::CacheOptions;
 use cuqds_engine::TorchBackend;
 use cuqds_plugins::DATASETS;
