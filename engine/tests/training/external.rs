@@ -132,6 +132,32 @@ fn torchscript_shape_mismatch_names_expected_and_actual() {
         .to_string();
     assert!(err.contains("[2, 3, 10, 2]"), "{err}");
     assert!(err.contains("[2, 3, 12, 2]"), "{err}");
+    // The same through the CLI: an error exit naming the model and both shapes,
+    // not a panic.
+    let cfg = tmp.path().join("wrong.yaml");
+    let yaml = format!(
+        "dataset: {{name: synthetic, params: {{train: 100, val: 50, test: 50, obs_len: 8, \
+         pred_len: 12}}}}\nmodel: {{name: torchscript, params: {{path: {}, modes: 3}}}}\n\
+         estimator: {{name: constant}}\ncalibrator: {{name: none}}\n\
+         train: {{epochs: 1, device: cpu, threads: 1}}\n",
+        file.display()
+    );
+    std::fs::write(&cfg, yaml).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds-engine"))
+        .args(["run", cfg.to_str().unwrap(), "--quiet", "--out"])
+        .arg(tmp.path().join("out"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        matches!(o.status.code(), Some(1 | 2)),
+        "{:?}: {stderr}",
+        o.status
+    );
+    for w in ["torchscript", "[2, 3, 10, 2]", "[2, 3, 12, 2]"] {
+        assert!(stderr.contains(w), "{w} missing: {stderr}");
+    }
+    assert!(!stderr.contains("panicked"), "{stderr}");
     // A missing file is a configuration error naming the key.
     let bad: PluginSpec =
         serde_yaml::from_str("{name: torchscript, params: {path: /nonexistent/model.pt}}").unwrap();
