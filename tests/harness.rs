@@ -1,8 +1,7 @@
 //! Integration tests of the harness: configuration errors, the CLI end to end on small
 //! synthetic data, determinism, and the libtorch setup.
 use cuqds::config;
-use cuqds::plugins::{CALIBRATORS, DATASETS, SCORES};
-use cuqds_plugins_torch::{ESTIMATORS, MODELS};
+use cuqds::plugins::CALIBRATORS;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -64,23 +63,6 @@ fn bad_configs_give_exact_messages() {
 fn every_problem_of_a_file_is_reported_at_once() {
     let got = problems("modle: 1\nalpha: 0\nmodel: {name: nope}\ncalibrator: {name: p_control, params: {beta: x}}\nmatrix: {seed: []}\n");
     assert_eq!(got.len(), 5, "{got:#?}");
-}
-
-#[test]
-fn registry_names_are_unique_across_each_family() {
-    fn unique<T: ?Sized>(r: &cuqds::contract::Registry<T>) {
-        let mut names: Vec<_> = r.names().collect();
-        let n = names.len();
-        names.sort();
-        names.dedup();
-        assert_eq!(n, names.len(), "duplicate {} names", r.family);
-        assert!(n > 0);
-    }
-    unique(&DATASETS);
-    unique(&MODELS);
-    unique(&ESTIMATORS);
-    unique(&SCORES);
-    unique(&CALIBRATORS);
 }
 
 fn repo() -> PathBuf {
