@@ -157,7 +157,6 @@ pub fn check_output(
     let (m, l) = (fwd.modes.size(), fwd.logits.size());
     let who = format!("model `{model}` ({stage})");
     let b = b as i64;
-    let kk = k.map(|k| k as i64).or(m.get(1).copied()).unwrap_or(-1);
     let kname = k.map_or("K".to_string(), |k| k.to_string());
     let modes_ok = m.len() == 4
         && m[0] == b
@@ -173,6 +172,7 @@ pub fn check_output(
             m,
         ));
     }
+    let kk = m[1]; // K, as the modes have it
     if l != [b, kk] {
         return Err(shape_error(
             &who,

@@ -331,6 +331,19 @@ fn parameters(registry: &Registry<dyn TorchModel>, name: &str, docs: &Splits, ou
     }
 }
 
+/// `docs/models.md` shows `models/tcn.rs` (from its first `use` on) verbatim.
+fn docs_example_is_tcn_rs() -> Result<Vec<String>, String> {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let read = |p: &str| std::fs::read_to_string(format!("{root}/{p}")).map_err(|e| e.to_string());
+    let (docs, tcn) = (read("../docs/models.md")?, read("tests/models/tcn.rs")?);
+    let code = tcn.find("use ").map_or(&tcn[..], |i| &tcn[i..]);
+    if docs.contains(code) {
+        Ok(Vec::new())
+    } else {
+        Err("docs/models.md's tcn example differs from engine/tests/models/tcn.rs".into())
+    }
+}
+
 /// One case of the runner: its name and what it runs (`Err`: why it failed).
 type Case = (String, Box<dyn Fn() -> Result<Vec<String>, String>>);
 
@@ -373,6 +386,10 @@ fn main() {
             .names()
             .map(|n| (format!("examples::{n}"), model_case(&EXAMPLES, n).1)),
     );
+    cases.push((
+        "examples::tcn_is_the_example_of_docs_models_md".into(),
+        Box::new(docs_example_is_tcn_rs),
+    ));
     cases.push((
         "broken_models_fail_the_suite".into(),
         Box::new(|| broken::broken_models_fail_the_suite().map(|()| Vec::new())),
