@@ -146,9 +146,15 @@ pub static BROKEN: Registry<dyn TorchModel> = Registry {
     ],
 };
 
-fn expect(out: &Outcome, name: &str, check: &str, words: &[&str]) -> Result<(), String> {
+/// The failure of `check` (with every one of `words`) the suite must find, as a line
+/// for the runner's output.
+fn expect(out: &Outcome, name: &str, check: &str, words: &[&str]) -> Result<String, String> {
     if out.failed(check, words) {
-        Ok(())
+        let why = out.failures.iter().find(|(c, _)| *c == check).map(|f| &f.1);
+        Ok(format!(
+            "{name} fails {check}: {}",
+            why.cloned().unwrap_or_default()
+        ))
     } else {
         Err(format!(
             "`{name}` should fail `{check}` with {words:?}; the suite found {:?}",
@@ -159,7 +165,7 @@ fn expect(out: &Outcome, name: &str, check: &str, words: &[&str]) -> Result<(), 
 
 /// The suite fails each broken model in the check it breaks, and the output check
 /// names the model, the stage and both shapes in training and at inference.
-pub fn broken_models_fail_the_suite() -> Result<(), String> {
+pub fn broken_models_fail_the_suite() -> Result<Vec<String>, String> {
     // The name comes from the module, as the registry's does.
     for n in BROKEN.names() {
         let mut m = BROKEN
@@ -177,11 +183,16 @@ pub fn broken_models_fail_the_suite() -> Result<(), String> {
         "[64, 6, 11, 2]",
         "expected [64, K, 12, 2]",
     ];
-    expect(&out, "wrong_shape", "shapes", &training)?;
+    let mut found = vec![expect(&out, "wrong_shape", "shapes", &training)?];
     let out = check_model(&BROKEN, "nondeterministic");
-    expect(&out, "nondeterministic", "determinism", &["same seed"])?;
+    found.push(expect(
+        &out,
+        "nondeterministic",
+        "determinism",
+        &["same seed"],
+    )?);
     let out = check_model(&BROKEN, "untrainable");
-    expect(&out, "untrainable", "training", &["did not fall"])?;
+    found.push(expect(&out, "untrainable", "training", &["did not fall"])?);
     // At inference (a prepared, untrained model; 100 test samples).
     one_thread();
     let data = small_data(1);
@@ -199,5 +210,6 @@ pub fn broken_models_fail_the_suite() -> Result<(), String> {
             return Err(format!("inference error {err:?} lacks {w:?}"));
         }
     }
-    Ok(())
+    found.push(format!("wrong_shape at inference: {err}"));
+    Ok(found)
 }

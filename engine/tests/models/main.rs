@@ -392,7 +392,7 @@ fn main() {
     ));
     cases.push((
         "broken_models_fail_the_suite".into(),
-        Box::new(|| broken::broken_models_fail_the_suite().map(|()| Vec::new())),
+        Box::new(broken::broken_models_fail_the_suite),
     ));
     let chosen: Vec<&Case> = cases
         .iter()
@@ -405,7 +405,8 @@ fn main() {
         }
         return;
     }
-    println!("\nrunning {} tests", chosen.len());
+    let plural = if chosen.len() == 1 { "" } else { "s" };
+    println!("\nrunning {} test{plural}", chosen.len());
     let mut failed = Vec::new();
     for (n, run) in &chosen {
         let result = catch_unwind(AssertUnwindSafe(run))
