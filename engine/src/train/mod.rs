@@ -77,7 +77,7 @@ pub enum TrainError {
     NoCuda,
     /// A cache entry of this training written by other code (see [`code_identity`]).
     #[error(
-        "it was trained by other code (code identity {}, now {})",
+        "trained by other code (code identity {}, now {})",
         short(was),
         short(now)
     )]
@@ -386,7 +386,7 @@ impl Trainer<'_> {
             Ok(None) => None,
             Err(e @ TrainError::StaleCode { .. }) => {
                 self.progress.note(format!(
-                    "{} retraining: the cached checkpoint {dir} is stale ({e})",
+                    "{} retraining: the cached checkpoint {dir} is stale: {e}",
                     self.tag
                 ));
                 None

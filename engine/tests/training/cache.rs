@@ -448,7 +448,7 @@ fn an_entry_trained_by_other_code_is_retrained_not_reused() {
     let err = c.load(tm, None).unwrap_err().to_string();
     assert_eq!(
         err,
-        "it was trained by other code (code identity code-b, now code-c)"
+        "trained by other code (code identity code-b, now code-c)"
     );
     // The real identity is neither: the entry is stale for the binary under test.
     let mut m = model(CACHED_MODEL, 7);
