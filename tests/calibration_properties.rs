@@ -16,7 +16,11 @@
 //! 5. Recovery after a threefold jump in score scale does not slow down as the stream
 //!    ages (`quantile_tracker`); the same figures recorded for `p_control`.
 //! 6. Scale equivariance.
-//! 7. A macro-generated suite over every calibrator.
+//!
+//! The contract and long-run coverage checks that every calibrator must pass (the
+//! former property 7, a `suite!` macro here with a hand list) are one suite over the
+//! registry: `plugins/calibrators/suite.rs`, run by
+//! `cargo test --release -p cuqds-plugins --lib calibrators::suite`.
 use cuqds::contract::{is_miss, BuildCtx, Calibrator, PluginSpec};
 use cuqds::metrics::{recovery_time, RECOVERY_TOLERANCE, RECOVERY_WINDOW};
 use cuqds::plugins::CALIBRATORS;
@@ -431,121 +435,5 @@ proptest! {
                 prop_assert!(want == *b || ((want - b) / want).abs() < 1e-9, "{} {}: {} vs {}", name, params, want, b);
             }
         }
-    }
-}
-
-// ---------------------------------------------------------------------------------
-// Property 7: one macro-generated suite over every calibrator.
-
-/// Every registered calibrator (and the variants with other code paths) gets a module
-/// of tests; `p7_the_suite_covers_every_registered_calibrator` fails when a calibrator
-/// is registered without being listed here.
-macro_rules! suite {
-    ($( $module:ident => ($name:literal, $params:literal) ),* $(,)?) => {
-        const SUITE: &[&str] = &[$($name),*];
-        $(
-            mod $module {
-                use super::*;
-
-                fn make() -> Box<dyn Calibrator> {
-                    build($name, $params, 0.1)
-                }
-
-                fn stream(seed: u64, n: usize, hostile: bool) -> Vec<f64> {
-                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                    (0..n)
-                        .map(|t| {
-                            let u: f64 = rng.random();
-                            if hostile && t % 37 == 5 {
-                                [f64::INFINITY, f64::NAN, 0.0, -2.0, 1e300][t % 5]
-                            } else {
-                                -(1.0 - u).ln() * if t > n / 2 { 3.0 } else { 1.0 }
-                            }
-                        })
-                        .collect()
-                }
-
-                proptest! {
-                    #![proptest_config(config(8))]
-                    #[test]
-                    fn deterministic_for_a_seed(seed in any::<u64>()) {
-                        let (val, test) = (stream(seed, 300, false), stream(seed ^ 1, 600, false));
-                        let a = run_stream(make().as_mut(), &val, &test);
-                        let b = run_stream(make().as_mut(), &val, &test);
-                        prop_assert_eq!(
-                            a.iter().map(|q| q.to_bits()).collect::<Vec<_>>(),
-                            b.iter().map(|q| q.to_bits()).collect::<Vec<_>>()
-                        );
-                    }
-
-                    #[test]
-                    fn thresholds_never_nan(seed in any::<u64>(), hostile in any::<bool>()) {
-                        let (val, test) = (stream(seed, 300, hostile), stream(seed ^ 2, 600, hostile));
-                        let q = run_stream(make().as_mut(), &val, &test);
-                        prop_assert_eq!(q.len(), test.len());
-                        prop_assert!(q.iter().all(|q| !q.is_nan()));
-                    }
-
-                    #[test]
-                    fn test_starts_from_the_validated_state(seed in any::<u64>()) {
-                        let (val, test) = (stream(seed, 300, false), stream(seed ^ 3, 400, false));
-                        // Step by step through validation, as the pipeline does …
-                        let mut a = make();
-                        for &s in &val {
-                            a.update(s);
-                        }
-                        a.start_test();
-                        let validated = a.threshold();
-                        // … a copy of that state continues exactly like the original,
-                        let mut copy = a.clone_box();
-                        let mut qa = Vec::new();
-                        a.run(&test, &mut qa);
-                        let qc: Vec<f64> = test.iter().map(|&s| { let q = copy.threshold(); copy.update(s); q }).collect();
-                        prop_assert_eq!(qa[0].to_bits(), validated.to_bits());
-                        prop_assert_eq!(
-                            qa.iter().map(|q| q.to_bits()).collect::<Vec<_>>(),
-                            qc.iter().map(|q| q.to_bits()).collect::<Vec<_>>()
-                        );
-                        // … and equals the batched run() over validation then test.
-                        let qb = run_stream(make().as_mut(), &val, &test);
-                        prop_assert_eq!(
-                            qa.iter().map(|q| q.to_bits()).collect::<Vec<_>>(),
-                            qb.iter().map(|q| q.to_bits()).collect::<Vec<_>>()
-                        );
-                    }
-                }
-            }
-        )*
-    };
-}
-
-suite! {
-    none => ("none", "null"),
-    split_cp => ("split_cp", "null"),
-    p_control => ("p_control", "null"),
-    quantile_tracker => ("quantile_tracker", "null"),
-    quantile_tracker_fixed => ("quantile_tracker", "{step: fixed, lr: 0.1}"),
-    quantile_tracker_decaying => ("quantile_tracker", "{step: decaying}"),
-    quantile_tracker_exclusive => ("quantile_tracker", "{step_window: exclusive, q0: 0.0}"),
-    aci => ("aci", "null"),
-    aci_clipped_window => ("aci", "{clipped: true, window: 100}"),
-    aci_higher_burn_in => ("aci", "{quantile: higher, burn_in: 200, window: 100}"),
-    pid => ("pid", "null"),
-    pid_exclusive => ("pid", "{step_window: exclusive}"),
-    pid_ewma => ("pid", "{scorecaster: ewma, c_sat: 0.2}"),
-    dtaci => ("dtaci", "null"),
-    sf_ogd => ("sf_ogd", "null"),
-    saocp => ("saocp", "null"),
-    window_cp => ("window_cp", "null"),
-    spci => ("spci", "{window: 60, lags: 5}"),
-}
-
-#[test]
-fn p7_the_suite_covers_every_registered_calibrator() {
-    for name in CALIBRATORS.names() {
-        assert!(
-            SUITE.contains(&name),
-            "calibrator `{name}` is not in the suite! list"
-        );
     }
 }
