@@ -375,6 +375,9 @@ const EQUIVARIANT: &[(&str, &str)] = &[
     ("dtaci", "{}"),
     ("sf_ogd", "{q0: Q0}"),
     ("saocp", "{q0: Q0}"),
+    ("dtaci", "{convention: reference}"),
+    ("sf_ogd", "{convention: reference}"),
+    ("saocp", "{convention: reference}"),
 ];
 
 fn scaled(params: &str, c: f64) -> String {

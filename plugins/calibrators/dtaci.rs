@@ -17,6 +17,31 @@
 //! sigma = 1/(2I), eta = sqrt(3/I) · sqrt((ln(K I) + 2)/((1 − alpha)² alpha³ +
 //! alpha² (1 − alpha)³)). Past scores: all (default) or a trailing window, in an
 //! order-statistics treap: O(K + log n) per step.
+//!
+//! `convention: reference` runs the loop of salesforce/online_conformal instead
+//! (`online_conformal/faci.py`, `FACI`; transcribed in the test
+//! `reference_convention_matches_the_transcription_of_faci_py`). Every difference
+//! from `cuqds` (the default):
+//!
+//! | | `cuqds` | `reference` |
+//! |---|---|---|
+//! | calibration | the validation scores update the experts online | buffered; at `start_test` NaNs dropped and outliers (z-score ≥ 5) removed, then fed through the same update (threshold 0 until then) |
+//! | first updates | from the first score | none until more than ⌊1/alpha⌋ scores are stored (the scores are still stored) |
+//! | beta_t | 1 − #{past < s}/(n + 1) | #{past ≥ s}/n |
+//! | expert error | 1{s_t > Q_t(1 − alpha^k)} by the conformal rank | 1{alpha^k > beta_t} |
+//! | expert levels | unclipped | clipped to [0, 1] after every step |
+//! | eta (default) | √(3/I) · √((ln(KI) + 2)/((1 − a)² a³ + a² (1 − a)³)) | the same with the denominator divided by 3: √3 times larger |
+//! | weights | w̄ = w e^{−eta ℓ} (shifted by the smallest loss), mixed in linear space | the same in log space with scipy's `logsumexp` |
+//! | threshold | the conformal (1 − ᾱ) quantile: ⌈(n + 1)(1 − ᾱ)⌉-th smallest, +inf beyond n, −inf for ᾱ ≥ 1 | numpy's `inverted_cdf` quantile at clip(1 − ᾱ, 0, 1): the ⌈n(1 − ᾱ)⌉-th smallest, always finite (0 with no scores) |
+//! | NaN score | stored as +inf | also (the reference would store the NaN, and its quantiles become NaN) |
+//!
+//! ᾱ = Σ p^k alpha^k is summed in expert order; the reference's `np.dot` may use
+//! another order (BLAS), which moves ᾱ by rounding only — the expert state does not
+//! depend on ᾱ. `gammas`, `interval`, `eta`, `sigma` and `window` keep their meaning
+//! under `reference` (the defaults are the reference's constants).
+use super::online_conformal::{
+    logsumexp, logsumexp2, np_clip, pinball_loss, Buffered, Convention, ReferenceLoop,
+};
 use super::order_stats::ScoreStore;
 use cuqds_contract::{defaults, Calibrator, Plugin};
 use serde::{Deserialize, Serialize};
@@ -44,6 +69,9 @@ pub const PLUGIN: Plugin<dyn Calibrator> = Plugin {
             c.within("sigma", s, 0.0, 1.0);
         }
         c.finish()?;
+        if p.convention == Convention::Reference {
+            return Ok(Box::new(Buffered::new(ReferenceDtAci::new(ctx.alpha, &p))));
+        }
         Ok(Box::new(DtAci::new(ctx.alpha, &p)))
     },
 };
@@ -61,6 +89,8 @@ pub struct Params {
     pub sigma: Option<f64>,
     /// Trailing window of past scores; null = all past scores.
     pub window: Option<usize>,
+    /// `cuqds` (default) or `reference` (salesforce/online_conformal's `faci.py`).
+    pub convention: Convention,
 }
 
 impl Default for Params {
@@ -71,6 +101,7 @@ impl Default for Params {
             eta: None,
             sigma: None,
             window: None,
+            convention: Convention::Cuqds,
         }
     }
 }
@@ -160,6 +191,96 @@ impl Calibrator for DtAci {
     }
 }
 
+/// `FACI` of salesforce/online_conformal (`convention: reference`).
+#[derive(Debug, Clone)]
+pub struct ReferenceDtAci {
+    coverage: f64,
+    gammas: Vec<f64>,
+    alphas: Vec<f64>,
+    log_w: Vec<f64>,
+    eta: f64,
+    sigma: f64,
+    /// Updates start once more than this many scores are stored.
+    min_scores: usize,
+    scores: ScoreStore,
+    q: f64,
+}
+
+impl ReferenceDtAci {
+    pub fn new(alpha: f64, p: &Params) -> Self {
+        let coverage = 1.0 - alpha;
+        let k = p.gammas.len();
+        let i = p.interval as f64;
+        let eta = p.eta.unwrap_or_else(|| {
+            let a = 1.0 - coverage;
+            let denom =
+                ((1.0 - a).powf(2.0) * a.powf(3.0) + a.powf(2.0) * (1.0 - a).powf(3.0)) / 3.0;
+            (3.0 / i).sqrt() * ((((p.interval * k) as f64).ln() + 2.0) / denom).sqrt()
+        });
+        Self {
+            coverage,
+            gammas: p.gammas.clone(),
+            alphas: vec![1.0 - coverage; k],
+            log_w: vec![0.0; k],
+            eta,
+            sigma: p.sigma.unwrap_or(1.0 / (2.0 * i)),
+            min_scores: (1.0 / (1.0 - coverage)).floor() as usize,
+            scores: ScoreStore::new(p.window),
+            q: 0.0,
+        }
+    }
+
+    /// `predict`: the inverted-CDF quantile at 1 − ᾱ.
+    fn predict(&self) -> f64 {
+        let lse = logsumexp(&self.log_w);
+        let a = self
+            .log_w
+            .iter()
+            .zip(&self.alphas)
+            .fold(0.0, |s, (w, a)| s + (w - lse).exp() * a);
+        self.scores.inverted_cdf(1.0 - a)
+    }
+
+    /// One pass of the loop body of `FACI.update`.
+    fn step(&mut self, score: f64) {
+        let n = self.scores.len();
+        if n > self.min_scores {
+            let beta = (n - self.scores.count_less(score)) as f64 / n as f64;
+            let q = 1.0 - self.coverage;
+            let wbar: Vec<f64> = self
+                .log_w
+                .iter()
+                .zip(&self.alphas)
+                .map(|(w, &a)| w - self.eta * pinball_loss(beta, a, q))
+                .collect();
+            let all = logsumexp(&wbar);
+            let k = self.gammas.len() as f64;
+            for (lw, &wb) in self.log_w.iter_mut().zip(&wbar) {
+                *lw = logsumexp2(wb, all, 1.0 - self.sigma, self.sigma / k);
+            }
+            let norm = logsumexp(&self.log_w);
+            for lw in &mut self.log_w {
+                *lw -= norm;
+            }
+            for (a, g) in self.alphas.iter_mut().zip(&self.gammas) {
+                let err = (*a > beta) as u8 as f64;
+                *a = np_clip(*a + g * (q - err), 0.0, 1.0);
+            }
+        }
+        self.scores.push(score);
+        self.q = self.predict();
+    }
+}
+
+impl ReferenceLoop for ReferenceDtAci {
+    fn threshold(&self) -> f64 {
+        self.q
+    }
+    fn step(&mut self, score: f64) {
+        ReferenceDtAci::step(self, score);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -195,5 +316,99 @@ mod tests {
             assert!((total - 1.0).abs() < 1e-9);
             assert!(!c.threshold().is_nan());
         }
+    }
+
+    /// A transcription of `FACI` in salesforce/online_conformal,
+    /// `online_conformal/faci.py`, for one horizon: built `from_other` (the calibration
+    /// residuals go through `update`), then the forecast loop (`predict`, then `update`).
+    /// scipy's `logsumexp` and numpy's sums and quantile are the shared transcriptions
+    /// in `online_conformal.rs`; `np.dot` is summed in order.
+    // Index loops and literal factors as the reference writes them.
+    #[allow(clippy::needless_range_loop, clippy::neg_multiply, clippy::identity_op)]
+    fn faci_py(calib: &[f64], test: &[f64], coverage: f64) -> Vec<f64> {
+        use crate::calibrators::online_conformal::{logsumexp, logsumexp2};
+        let gammas: Vec<f64> = (0..8).map(|k| 0.001 * 2f64.powi(k)).collect();
+        let k = gammas.len();
+        let mut alphas = vec![1.0 - coverage; k];
+        let mut log_w = vec![0.0f64; k];
+        let big_i = 100usize;
+        let sigma = 1.0 / (2 * big_i) as f64;
+        let eta = {
+            let alpha = 1.0 - coverage;
+            let denom = ((1.0 - alpha).powf(2.0) * alpha.powf(3.0)
+                + alpha.powf(2.0) * (1.0 - alpha).powf(3.0))
+                / 3.0;
+            (3.0 / big_i as f64).sqrt() * ((((big_i * k) as f64).ln() + 2.0) / denom).sqrt()
+        };
+        let mut residuals: Vec<f64> = Vec::new();
+        let predict = |log_w: &[f64], alphas: &[f64], residuals: &[f64]| -> f64 {
+            let lse = logsumexp(log_w);
+            let mut alpha = 0.0;
+            for j in 0..k {
+                alpha += (log_w[j] - lse).exp() * alphas[j];
+            }
+            // utils.quantile: np.quantile(arr, clip(q, 0, 1), method="inverted_cdf")
+            if residuals.is_empty() {
+                return 0.0;
+            }
+            let q = (1.0 - alpha).clamp(0.0, 1.0);
+            let mut sorted: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
+            sorted.sort_by(f64::total_cmp);
+            let index = sorted.len() as f64 * q - 1.0;
+            let previous = index.floor();
+            let i = if index - previous == 0.0 {
+                previous
+            } else {
+                previous + 1.0
+            };
+            sorted[(i.max(0.0) as usize).min(sorted.len() - 1)]
+        };
+        let update =
+            |s: f64, log_w: &mut Vec<f64>, alphas: &mut Vec<f64>, residuals: &mut Vec<f64>| {
+                if residuals.len() > (1.0 / (1.0 - coverage)).floor() as usize {
+                    // beta = np.mean(residuals >= s)
+                    let beta = residuals.iter().filter(|&&r| r >= s).count() as f64
+                        / residuals.len() as f64;
+                    // losses = pinball_loss(beta, self.alphas[h], 1 - self.coverage)
+                    let q = 1.0 - coverage;
+                    let losses: Vec<f64> = alphas
+                        .iter()
+                        .map(|&a| (q * (beta - a)).max((1.0 - q) * (a - beta)))
+                        .collect();
+                    let wbar: Vec<f64> = (0..k).map(|j| log_w[j] - eta * losses[j]).collect();
+                    let l = logsumexp(&wbar);
+                    let mixed: Vec<f64> = (0..k)
+                        .map(|j| logsumexp2(wbar[j], l, 1.0 - sigma, sigma / k as f64))
+                        .collect();
+                    let norm = logsumexp(&mixed);
+                    *log_w = mixed.iter().map(|m| m - norm).collect();
+                    // err = self.alphas[h] > beta; alphas = clip(alphas + gammas * (a - err), 0, 1)
+                    for j in 0..k {
+                        let err = if alphas[j] > beta { 1.0 } else { 0.0 };
+                        alphas[j] =
+                            (alphas[j] + gammas[j] * ((1.0 - coverage) - err)).clamp(0.0, 1.0);
+                    }
+                }
+                residuals.push(s);
+            };
+        for &s in calib {
+            update(s, &mut log_w, &mut alphas, &mut residuals);
+        }
+        let mut out = Vec::new();
+        for &s in test {
+            out.push(predict(&log_w, &alphas, &residuals));
+            update(s, &mut log_w, &mut alphas, &mut residuals);
+        }
+        out
+    }
+
+    #[test]
+    fn reference_convention_matches_the_transcription_of_faci_py() {
+        use crate::calibrators::online_conformal::*;
+        let (val, test) = reference_stream();
+        let want = faci_py(&remove_outliers(&val), &test, 1.0 - 0.1);
+        let ours = run_reference_stream("dtaci", "{convention: reference}");
+        assert_same_bits(&ours, &want);
+        assert_ne!(run_reference_stream("dtaci", "{}"), ours);
     }
 }

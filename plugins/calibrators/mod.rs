@@ -15,6 +15,8 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     spci,
 ]);
 
+/// Shared pieces of the salesforce/online_conformal conventions (not a plugin).
+pub mod online_conformal;
 /// Shared order-statistics structures (not a plugin).
 pub mod order_stats;
 

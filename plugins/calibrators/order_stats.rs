@@ -282,6 +282,26 @@ impl ScoreStore {
     pub fn count_less(&self, score: f64) -> usize {
         self.set.count_less(sanitize(score))
     }
+
+    /// numpy's `quantile(scores, clip(p, 0, 1), method="inverted_cdf")` of the stored
+    /// scores, 0 when there are none (salesforce/online_conformal's `utils.quantile`):
+    /// the order statistic at 0-based index ⌈n p − 1⌉ (≥ 0), with numpy's product.
+    pub fn inverted_cdf(&self, p: f64) -> f64 {
+        let n = self.len();
+        if n == 0 {
+            return 0.0;
+        }
+        let p = if p.is_nan() { p } else { p.clamp(0.0, 1.0) };
+        let index = n as f64 * p - 1.0;
+        let previous = index.floor();
+        let i = if index - previous == 0.0 {
+            previous
+        } else {
+            previous + 1.0
+        };
+        let i = if i < 0.0 { 0 } else { (i as usize).min(n - 1) };
+        self.set.kth(i + 1).unwrap_or(f64::INFINITY)
+    }
 }
 
 /// min and max of the finite scores in a trailing window (the step size of the

@@ -42,6 +42,9 @@ pub const VARIANTS: &[(&str, &str)] = &[
     ("pid", "{step_window: exclusive}"),
     ("pid", "{ki: 0.0, step: fixed, lr: 0.1}"),
     ("dtaci", "{window: 200}"),
+    ("dtaci", "{convention: reference}"),
+    ("sf_ogd", "{convention: reference}"),
+    ("saocp", "{convention: reference}"),
     ("window_cp", "{window: 20}"),
     ("spci", "{window: 60, lags: 5}"),
 ];
