@@ -1,8 +1,21 @@
 //! Calibrator throughput on a 10-million-step score stream (issue: foundation).
-//! Run with `cargo bench --bench calibrators`; prints steps per second per calibrator.
+//! Run with `cargo bench --bench calibrators`; prints steps per second per calibrator
+//! (every registered one with its defaults, then the options in `OPTIONS`), the median
+//! of `CUQDS_BENCH_RUNS` runs (default 5). The machine may be shared: report what else
+//! ran.
 use cuqds::contract::{BuildCtx, PluginSpec};
 use cuqds::plugins::CALIBRATORS;
 use std::time::Instant;
+
+/// Non-default options whose cost differs from the defaults'.
+const OPTIONS: &[(&str, &str)] = &[
+    ("sf_ogd", "{convention: reference}"),
+    ("saocp", "{convention: reference}"),
+    ("dtaci", "{convention: reference}"),
+    ("dtaci", "{space: radius}"),
+    ("eci", "{variant: cutoff}"),
+    ("eci", "{variant: integral}"),
+];
 
 fn main() {
     let n: usize = std::env::var("CUQDS_BENCH_STEPS")
@@ -23,15 +36,28 @@ fn main() {
     let val = &scores[..10_000];
     let ctx = BuildCtx::standalone("calibrator");
     println!(
-        "{:<18} {:>12} {:>14} {:>12}",
+        "{:<34} {:>12} {:>14} {:>12}",
         "calibrator", "steps", "steps/s", "ns/step"
     );
-    for name in CALIBRATORS.names() {
+    let runs: usize = std::env::var("CUQDS_BENCH_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
+    let specs = CALIBRATORS
+        .names()
+        .map(|n| (n.to_string(), PluginSpec::named(n)))
+        .chain(OPTIONS.iter().map(|&(n, p)| {
+            let spec = PluginSpec {
+                name: n.into(),
+                params: serde_yaml::from_str(p).expect("bench options are YAML"),
+            };
+            (format!("{n} {p}"), spec)
+        }));
+    for (label, spec) in specs {
+        let build = || CALIBRATORS.build(&spec, &ctx).expect(&label);
         // Slow calibrators (e.g. spci) run on a prefix sized to take about a second.
         let probe = {
-            let mut c = CALIBRATORS
-                .build(&PluginSpec::named(name), &ctx)
-                .expect(name);
+            let mut c = build();
             let mut q = Vec::new();
             c.run(val, &mut q);
             c.start_test();
@@ -42,27 +68,27 @@ fn main() {
         };
         let n = n.min(((1.0 / probe.max(1e-12)) as usize).max(1000));
         let scores = &scores[..n];
-        let mut best = f64::INFINITY;
+        let mut times = Vec::with_capacity(runs);
         let mut q = Vec::with_capacity(n);
-        for _ in 0..3 {
-            let mut c = CALIBRATORS
-                .build(&PluginSpec::named(name), &ctx)
-                .expect(name);
+        for _ in 0..runs.max(1) {
+            let mut c = build();
             q.clear();
             c.run(val, &mut q);
             c.start_test();
             q.clear();
             let t0 = Instant::now();
             c.run(scores, &mut q);
-            best = best.min(t0.elapsed().as_secs_f64());
+            times.push(t0.elapsed().as_secs_f64());
             std::hint::black_box(&q);
         }
+        times.sort_by(f64::total_cmp);
+        let median = times[times.len() / 2];
         println!(
-            "{:<18} {:>12} {:>14.3e} {:>12.2}",
-            name,
+            "{:<34} {:>12} {:>14.3e} {:>12.2}",
+            label,
             n,
-            n as f64 / best,
-            best * 1e9 / n as f64
+            n as f64 / median,
+            median * 1e9 / n as f64
         );
     }
 }

@@ -39,12 +39,32 @@
 //! another order (BLAS), which moves ᾱ by rounding only — the expert state does not
 //! depend on ᾱ. `gammas`, `interval`, `eta`, `sigma` and `window` keep their meaning
 //! under `reference` (the defaults are the reference's constants).
+//!
+//! `space: radius` (FACI-S; default `alpha`) runs the experts on the threshold itself
+//! instead of on the level: expert k is an online-gradient learner of the radius,
+//! s^k ← s^k − gamma_k · D · ∂ℓ(s_t, s^k) (pinball loss at 1 − alpha, D = √3 · the
+//! largest calibration score), the weights are DtACI's with eta_t =
+//! √((ln(KI) + 2)/L_t), L_t = I × the mean of the last I expected squared losses
+//! (I (D (1 − alpha))² before any), and the threshold is Σ p^k s^k: always finite,
+//! never infinite. It is `FACI_S` of salesforce/online_conformal's `faci.py` with that
+//! file's conventions (transcribed in the test
+//! `radius_space_matches_the_transcription_of_faci_s`): the calibration of the
+//! `reference` rows above (buffered, outliers removed, then fed through the update;
+//! threshold 0 until then) whatever `convention` says, experts starting at 0,
+//! unclamped; `window` does not apply (no stored scores), and `eta` (null: the
+//! adaptive rate above) replaces eta_t when given. The expected squared loss
+//! Σ p^k ℓ_k² and Σ p^k s^k are summed in expert order (the reference's `np.dot` may
+//! use another order, a rounding-level difference that here feeds back into the
+//! state). A NaN score counts as +inf, and an infinite score moves the radii but
+//! leaves the weights and the loss history (the reference's weights become NaN).
 use super::online_conformal::{
-    logsumexp, logsumexp2, np_clip, pinball_loss, Buffered, Convention, ReferenceLoop,
+    logsumexp, logsumexp2, np_clip, pinball_loss, pinball_loss_grad, Buffered, Convention,
+    ReferenceLoop,
 };
 use super::order_stats::ScoreStore;
 use cuqds_contract::{defaults, Calibrator, Plugin};
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 
 pub const PLUGIN: Plugin<dyn Calibrator> = Plugin {
     summary: "DtACI: exponentially weighted mixture of ACI experts over a grid of gamma values",
@@ -69,6 +89,9 @@ pub const PLUGIN: Plugin<dyn Calibrator> = Plugin {
             c.within("sigma", s, 0.0, 1.0);
         }
         c.finish()?;
+        if p.space == Space::Radius {
+            return Ok(Box::new(Buffered::new(FaciS::new(ctx.alpha, &p))));
+        }
         if p.convention == Convention::Reference {
             return Ok(Box::new(Buffered::new(ReferenceDtAci::new(ctx.alpha, &p))));
         }
@@ -91,6 +114,19 @@ pub struct Params {
     pub window: Option<usize>,
     /// `cuqds` (default) or `reference` (salesforce/online_conformal's `faci.py`).
     pub convention: Convention,
+    /// `alpha` (default: experts on the level) or `radius` (FACI-S: on the threshold).
+    pub space: Space,
+}
+
+/// What DtACI's experts learn.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Space {
+    /// The miscoverage level alpha^k (DtACI / FACI).
+    #[default]
+    Alpha,
+    /// The threshold itself (FACI-S).
+    Radius,
 }
 
 impl Default for Params {
@@ -102,6 +138,7 @@ impl Default for Params {
             sigma: None,
             window: None,
             convention: Convention::Cuqds,
+            space: Space::Alpha,
         }
     }
 }
@@ -281,6 +318,127 @@ impl ReferenceLoop for ReferenceDtAci {
     }
 }
 
+/// `FACI_S` of salesforce/online_conformal (`space: radius`).
+#[derive(Debug, Clone)]
+pub struct FaciS {
+    coverage: f64,
+    gammas: Vec<f64>,
+    s_hats: Vec<f64>,
+    log_w: Vec<f64>,
+    interval: usize,
+    eta: Option<f64>,
+    sigma: f64,
+    scale: f64,
+    /// The last `interval` expected squared losses, oldest first.
+    loss_sq: VecDeque<f64>,
+    q: f64,
+}
+
+impl FaciS {
+    pub fn new(alpha: f64, p: &Params) -> Self {
+        let k = p.gammas.len();
+        Self {
+            coverage: 1.0 - alpha,
+            gammas: p.gammas.clone(),
+            s_hats: vec![0.0; k],
+            log_w: vec![0.0; k],
+            interval: p.interval,
+            eta: p.eta,
+            sigma: p.sigma.unwrap_or(1.0 / (2.0 * p.interval as f64)),
+            scale: 1.0,
+            loss_sq: VecDeque::with_capacity(p.interval + 1),
+            q: 0.0,
+        }
+    }
+
+    /// `FACI_S.eta`: from the mean of the last I expected squared losses.
+    fn eta(&self) -> f64 {
+        if let Some(e) = self.eta {
+            return e;
+        }
+        let i = self.interval as f64;
+        let sum = if self.loss_sq.is_empty() {
+            i * (self.scale * self.coverage).powf(2.0)
+        } else {
+            let (a, b) = self.loss_sq.as_slices();
+            let v: Vec<f64> = a.iter().chain(b).copied().collect();
+            super::online_conformal::np_sum(&v) * (i / v.len() as f64)
+        };
+        ((((self.gammas.len() * self.interval) as f64).ln() + 2.0) / sum).sqrt()
+    }
+
+    fn weights(&self) -> Vec<f64> {
+        let lse = logsumexp(&self.log_w);
+        self.log_w.iter().map(|w| (w - lse).exp()).collect()
+    }
+
+    /// One pass of the loop body of `FACI_S.update`.
+    fn step(&mut self, score: f64) {
+        let s = if score.is_nan() { f64::INFINITY } else { score };
+        if s == f64::INFINITY {
+            // Every loss is infinite, so the reference's weights become NaN; the radii
+            // still move up, the weights and the loss history stay.
+            for (sh, g) in self.s_hats.iter_mut().zip(&self.gammas) {
+                *sh -= g * self.scale * pinball_loss_grad(s, *sh, self.coverage);
+            }
+            self.q = self.mixture();
+            return;
+        }
+        let w = self.weights();
+        let losses: Vec<f64> = self
+            .s_hats
+            .iter()
+            .map(|&sh| pinball_loss(s, sh, self.coverage))
+            .collect();
+        let eta = self.eta();
+        let wbar: Vec<f64> = self
+            .log_w
+            .iter()
+            .zip(&losses)
+            .map(|(lw, l)| lw - eta * l)
+            .collect();
+        let all = logsumexp(&wbar);
+        let k = self.gammas.len() as f64;
+        for (lw, &wb) in self.log_w.iter_mut().zip(&wbar) {
+            *lw = logsumexp2(wb, all, 1.0 - self.sigma, self.sigma / k);
+        }
+        let norm = logsumexp(&self.log_w);
+        for lw in &mut self.log_w {
+            *lw -= norm;
+        }
+        let expected = w.iter().zip(&losses).fold(0.0, |a, (w, l)| a + w * (l * l));
+        self.loss_sq.push_back(expected);
+        if self.loss_sq.len() > self.interval {
+            self.loss_sq.pop_front();
+        }
+        for (sh, g) in self.s_hats.iter_mut().zip(&self.gammas) {
+            let grad = pinball_loss_grad(s, *sh, self.coverage);
+            *sh -= g * self.scale * grad;
+        }
+        self.q = self.mixture();
+    }
+
+    /// `predict`: Σ p^k s^k.
+    fn mixture(&self) -> f64 {
+        self.weights()
+            .iter()
+            .zip(&self.s_hats)
+            .fold(0.0, |a, (w, sh)| a + w * sh)
+    }
+}
+
+impl ReferenceLoop for FaciS {
+    fn threshold(&self) -> f64 {
+        self.q
+    }
+    fn step(&mut self, score: f64) {
+        FaciS::step(self, score);
+    }
+    fn calibrate(&mut self, calibration: &[f64]) {
+        self.scale = super::online_conformal::reference_scale(calibration);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -410,5 +568,83 @@ mod tests {
         let ours = run_reference_stream("dtaci", "{convention: reference}");
         assert_same_bits(&ours, &want);
         assert_ne!(run_reference_stream("dtaci", "{}"), ours);
+    }
+
+    /// A transcription of `FACI_S` in salesforce/online_conformal,
+    /// `online_conformal/faci.py`: `__init__` (scale from the calibration residuals,
+    /// which then go through `update`) and the forecast loop. `np.dot` in order.
+    // Index loops and literal factors as the reference writes them.
+    #[allow(clippy::needless_range_loop, clippy::neg_multiply, clippy::identity_op)]
+    fn faci_s_py(calib: &[f64], test: &[f64], coverage: f64) -> Vec<f64> {
+        use crate::calibrators::online_conformal::{logsumexp, logsumexp2, np_sum};
+        let gammas: Vec<f64> = (0..8).map(|k| 0.001 * 2f64.powi(k)).collect();
+        let k = gammas.len();
+        let mut s_hats = vec![0.0f64; k];
+        let mut log_w = vec![0.0f64; k];
+        let big_i = 100usize;
+        let sigma = 1.0 / (2 * big_i) as f64;
+        let scale = if calib.is_empty() {
+            1.0
+        } else {
+            calib.iter().map(|r| r.abs()).fold(f64::MIN, f64::max) * 3f64.sqrt()
+        };
+        let mut prev_loss_sq: Vec<f64> = Vec::new();
+        let pinball = |y: f64, yhat: f64, q: f64| (q * (y - yhat)).max((1.0 - q) * (yhat - y));
+        let grad = |y: f64, yhat: f64, q: f64| {
+            -q * (y > yhat) as i32 as f64 + (1.0 - q) * (y < yhat) as i32 as f64
+        };
+        let dot = |a: &[f64], b: &[f64]| {
+            let mut s = 0.0;
+            for j in 0..a.len() {
+                s += a[j] * b[j];
+            }
+            s
+        };
+        let update = |s: f64, s_hats: &mut Vec<f64>, log_w: &mut Vec<f64>, prev: &mut Vec<f64>| {
+            let lse = logsumexp(log_w);
+            let w: Vec<f64> = log_w.iter().map(|x| (x - lse).exp()).collect();
+            let losses: Vec<f64> = s_hats.iter().map(|&sh| pinball(s, sh, coverage)).collect();
+            // def eta(self, horizon)
+            let loss_sq = &prev[prev.len().saturating_sub(big_i)..];
+            let loss_sq_sum = if loss_sq.is_empty() {
+                big_i as f64 * (scale * coverage).powf(2.0)
+            } else {
+                np_sum(loss_sq) * (big_i as f64 / loss_sq.len() as f64)
+            };
+            let eta = ((((k * big_i) as f64).ln() + 2.0) / loss_sq_sum).sqrt();
+            let wbar: Vec<f64> = (0..k).map(|j| log_w[j] - eta * losses[j]).collect();
+            let l = logsumexp(&wbar);
+            let mixed: Vec<f64> = (0..k)
+                .map(|j| logsumexp2(wbar[j], l, 1.0 - sigma, sigma / k as f64))
+                .collect();
+            let norm = logsumexp(&mixed);
+            *log_w = mixed.iter().map(|m| m - norm).collect();
+            let sq: Vec<f64> = losses.iter().map(|l| l.powi(2)).collect();
+            prev.push(dot(&w, &sq));
+            for j in 0..k {
+                s_hats[j] -= gammas[j] * scale * grad(s, s_hats[j], coverage);
+            }
+        };
+        for &s in calib {
+            update(s, &mut s_hats, &mut log_w, &mut prev_loss_sq);
+        }
+        let mut out = Vec::new();
+        for &s in test {
+            let lse = logsumexp(&log_w);
+            let w: Vec<f64> = log_w.iter().map(|x| (x - lse).exp()).collect();
+            out.push(dot(&w, &s_hats));
+            update(s, &mut s_hats, &mut log_w, &mut prev_loss_sq);
+        }
+        out
+    }
+
+    #[test]
+    fn radius_space_matches_the_transcription_of_faci_s() {
+        use crate::calibrators::online_conformal::*;
+        let (val, test) = reference_stream();
+        let want = faci_s_py(&remove_outliers(&val), &test, 1.0 - 0.1);
+        let ours = run_reference_stream("dtaci", "{space: radius}");
+        assert_same_bits(&ours, &want);
+        assert!(ours.iter().all(|q| q.is_finite()));
     }
 }

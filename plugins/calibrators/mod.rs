@@ -13,6 +13,9 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     saocp,
     window_cp,
     spci,
+    eci,
+    agaci,
+    nexcp,
 ]);
 
 /// Shared pieces of the salesforce/online_conformal conventions (not a plugin).

@@ -45,6 +45,9 @@ pub const VARIANTS: &[(&str, &str)] = &[
     ("dtaci", "{convention: reference}"),
     ("sf_ogd", "{convention: reference}"),
     ("saocp", "{convention: reference}"),
+    ("dtaci", "{space: radius}"),
+    ("eci", "{variant: cutoff}"),
+    ("eci", "{variant: integral}"),
     ("window_cp", "{window: 20}"),
     ("spci", "{window: 60, lags: 5}"),
 ];
