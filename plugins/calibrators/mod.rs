@@ -13,8 +13,13 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     saocp,
     window_cp,
     spci,
+    eci,
+    agaci,
+    nexcp,
 ]);
 
+/// Shared pieces of the salesforce/online_conformal conventions (not a plugin).
+pub mod online_conformal;
 /// Shared order-statistics structures (not a plugin).
 pub mod order_stats;
 
