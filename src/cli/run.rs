@@ -27,9 +27,28 @@ pub struct Args {
     #[arg(long, value_parser = parse_shard)]
     pub shard: Option<(usize, usize)>,
     /// Train every model even when a cached checkpoint of the same training exists
-    /// (checkpoints are cached in `<out>/../.cache/`, e.g. `results/.cache/`).
+    /// (checkpoints are cached in `<out>/../.cache/`, e.g. `results/.cache/`). A cached
+    /// checkpoint trained by other code (another code identity) is retrained anyway.
     #[arg(long)]
     pub retrain: bool,
+    /// The checkpoint cache directory (default: the config's `output.cache`, else
+    /// `<out>/../.cache`).
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+}
+
+/// `--cache-dir`, else the config's `output.cache` (relative to the config file), else
+/// the default beside the run directory.
+fn cache_dir(flag: Option<&Path>, exp: &Experiment, out: &Path) -> PathBuf {
+    let configured = exp
+        .cells
+        .first()
+        .and_then(|c| c.config.output.cache.as_ref());
+    match (flag, configured) {
+        (Some(d), _) => d.to_path_buf(),
+        (None, Some(c)) => exp.base_dir.join(c),
+        (None, None) => pipeline::default_cache_dir(out),
+    }
 }
 
 fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
@@ -81,7 +100,7 @@ pub fn exec(a: Args, progress: Progress, backend: &dyn Backend) -> Result<()> {
     }
     let opts = RunOptions {
         cache: pipeline::CacheOptions {
-            dir: Some(pipeline::default_cache_dir(&dir)),
+            dir: Some(cache_dir(a.cache_dir.as_deref(), &full, &dir)),
             retrain: a.retrain,
         },
         run_dir: Some(dir.clone()),

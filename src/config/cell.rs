@@ -42,6 +42,10 @@ pub struct OutputConfig {
     pub steps: bool,
     /// Draw `plots/` at the end of the run (needs `steps`).
     pub plots: bool,
+    /// The checkpoint cache directory, relative to the config file; default
+    /// `<out>/../.cache` (`results/.cache`). `cuqds run --cache-dir` overrides it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cache: Option<String>,
 }
 
 impl Default for OutputConfig {
@@ -50,6 +54,7 @@ impl Default for OutputConfig {
             dir: None,
             steps: true,
             plots: true,
+            cache: None,
         }
     }
 }
