@@ -76,12 +76,13 @@ pub fn horizon_metrics(per_step: &[f64], alpha: f64) -> Metrics {
     m
 }
 
-/// Area under the retention curve of `errors` retained in the order of `sigma`.
-fn retention_area(order_key: &[f64], errors: &[f64]) -> f64 {
+/// The retention curve of `errors` retained in ascending order of `order_key`:
+/// R(k) = Σ_{i<k} e_(i) / N for k = 0..=N (rejected samples count as error 0), a tie
+/// group contributing its mean error at each of its positions.
+pub fn retention_curve(order_key: &[f64], errors: &[f64]) -> Vec<f64> {
     let n = errors.len();
     let mut idx: Vec<usize> = (0..n).collect();
     idx.sort_by(|&a, &b| order_key[a].total_cmp(&order_key[b]));
-    // Tie groups: each position holds the group's mean error.
     let mut e = vec![0.0; n];
     let mut start = 0;
     while start < n {
@@ -93,13 +94,21 @@ fn retention_area(order_key: &[f64], errors: &[f64]) -> f64 {
         e[start..end].fill(m);
         start = end;
     }
-    let (mut cum, mut area) = (0.0, 0.0);
+    let mut curve = Vec::with_capacity(n + 1);
+    let mut cum = 0.0;
+    curve.push(0.0);
     for x in e {
-        let next = cum + x / n as f64;
-        area += (cum + next) / 2.0;
-        cum = next;
+        cum += x / n as f64;
+        curve.push(cum);
     }
-    area / n as f64
+    curve
+}
+
+/// Area under the retention curve (trapezoid rule over k = 0..N, x = k / N).
+fn retention_area(order_key: &[f64], errors: &[f64]) -> f64 {
+    let c = retention_curve(order_key, errors);
+    let n = errors.len() as f64;
+    c.windows(2).map(|w| (w[0] + w[1]) / 2.0).sum::<f64>() / n
 }
 
 /// `retention_auc` and `retention_auc_norm` of per-sample `sigma` and `errors` (ADE).

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 mod gallery;
 mod reliability;
+mod retention;
 
 /// Per-step series of one cell.
 struct Series {
@@ -273,6 +274,7 @@ pub fn plot_run(
     }
     written.extend(reliability::plot_reliability(dir, exp, font.is_some())?);
     written.extend(gallery::plot_gallery(dir, exp, font.is_some())?);
+    written.extend(retention::plot_retention(dir, exp, font.is_some())?);
     Ok(written)
 }
 

@@ -1,0 +1,189 @@
+//! Retention curves (SPEC §7, `retention_auc`; the Shifts benchmark): per group of
+//! cells that share every axis but the estimator, the calibrator and the region, one
+//! figure with one line per estimator — the top-mode ADE summed over the retained
+//! samples, divided by N (rejected samples count as 0), against the fraction retained
+//! when samples are retained by ascending sigma — with the oracle ordering (by the
+//! error itself) and the random one (a straight line) for reference. Read from the
+//! cells' `steps.parquet` (`sigma`, `min_ade_1`: the top mode's ADE).
+use super::{atomic_image, colour};
+use crate::config::{Cell, Experiment};
+use crate::metrics::region::retention_curve;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// (label, points) of one curve, thinned to at most 400 points.
+type Curve = (String, Vec<(f64, f64)>);
+
+fn thin(curve: &[f64]) -> Vec<(f64, f64)> {
+    let n = curve.len().saturating_sub(1).max(1);
+    let step = n.div_ceil(400).max(1);
+    (0..=n)
+        .step_by(step)
+        .chain(std::iter::once(n))
+        .map(|k| (k as f64 / n as f64, curve[k.min(curve.len() - 1)]))
+        .collect()
+}
+
+type Group<'a> = (Vec<(String, String)>, Vec<&'a Cell>);
+
+fn groups(exp: &Experiment) -> Vec<Group<'_>> {
+    let mut out: Vec<Group> = Vec::new();
+    for c in &exp.cells {
+        let key: Vec<(String, String)> = c
+            .axes
+            .iter()
+            .filter(|(a, _)| !["estimator", "calibrator", "region", "score"].contains(&a.as_str()))
+            .cloned()
+            .collect();
+        match out.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, cells)) => cells.push(c),
+            None => out.push((key, vec![c])),
+        }
+    }
+    out
+}
+
+/// One curve per estimator of a group (its first cell with sigma and a top-mode ADE),
+/// then the oracle and the random ordering of the first estimator's errors.
+fn curves(dir: &Path, cells: &[&Cell]) -> Result<Vec<Curve>, String> {
+    let mut out: Vec<Curve> = Vec::new();
+    let mut reference: Option<Vec<f64>> = None;
+    for c in cells {
+        let label = c
+            .axes
+            .iter()
+            .find(|(a, _)| a == "estimator")
+            .map(|(_, v)| v.clone())
+            .unwrap_or_else(|| c.config.estimator.name.clone());
+        let path = dir.join("cells").join(&c.id).join("steps.parquet");
+        if out.iter().any(|(l, _)| *l == label) || !path.exists() {
+            continue;
+        }
+        let t = crate::output::tabular::Table::read(&path).map_err(|e| e.to_string())?;
+        if !t.has("min_ade_1") {
+            continue;
+        }
+        let sigma: Option<Vec<f64>> = t
+            .f64s("sigma")
+            .map_err(|e| e.to_string())?
+            .into_iter()
+            .collect();
+        let ade: Option<Vec<f64>> = t
+            .f64s("min_ade_1")
+            .map_err(|e| e.to_string())?
+            .into_iter()
+            .collect();
+        let (Some(sigma), Some(ade)) = (sigma, ade) else {
+            continue;
+        };
+        out.push((label, thin(&retention_curve(&sigma, &ade))));
+        reference.get_or_insert(ade);
+    }
+    if let Some(e) = reference {
+        let mean = e.iter().sum::<f64>() / e.len().max(1) as f64;
+        out.push((
+            "oracle (by the error)".into(),
+            thin(&retention_curve(&e, &e)),
+        ));
+        out.push(("random".into(), vec![(0.0, 0.0), (1.0, mean)]));
+    }
+    Ok(out)
+}
+
+fn figure<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    curves: &[Curve],
+) -> Result<(), String> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+    root.fill(&WHITE).map_err(err)?;
+    let top = curves
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|x| x.1))
+        .fold(0.0f64, f64::max)
+        .max(1e-9);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(12)
+        .margin_right(30)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..1f64, 0f64..top * 1.05)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("fraction of test samples retained (ascending sigma)")
+        .y_desc("Σ top-mode ADE of the retained / N (m)")
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(err)?;
+    let n = curves.len();
+    for (i, (label, pts)) in curves.iter().enumerate() {
+        let c = match n - i {
+            2 => BLACK.to_rgba(),
+            1 => RGBColor(150, 150, 150).to_rgba(),
+            _ => colour(i),
+        };
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+            .map_err(err)?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(|e| e.to_string())
+}
+
+/// Write `plots/retention-<n>.svg` (and `.png` with a font) per group; returns the
+/// files written.
+pub fn plot_retention(dir: &Path, exp: &Experiment, png: bool) -> Result<Vec<PathBuf>, String> {
+    let mut written = Vec::new();
+    for (g, (key, cells)) in groups(exp).iter().enumerate() {
+        let curves = curves(dir, cells)?;
+        if curves.is_empty() {
+            continue;
+        }
+        let others: Vec<String> = key.iter().map(|(a, v)| format!("{a}={v}")).collect();
+        let title = format!(
+            "{} — retention of the top-mode ADE by sigma{}",
+            exp.name,
+            if others.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", others.join(", "))
+            }
+        );
+        let svg = dir
+            .join("plots")
+            .join(format!("retention-{:02}.svg", g + 1));
+        std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
+        let size = (800, 650);
+        atomic_image(&svg, |p| {
+            figure(
+                SVGBackend::new(p, size).into_drawing_area(),
+                &title,
+                &curves,
+            )
+        })?;
+        written.push(svg.clone());
+        if png {
+            let png = svg.with_extension("png");
+            atomic_image(&png, |p| {
+                figure(
+                    BitMapBackend::new(p, size).into_drawing_area(),
+                    &title,
+                    &curves,
+                )
+            })?;
+            written.push(png);
+        }
+    }
+    Ok(written)
+}
