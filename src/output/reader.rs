@@ -72,6 +72,7 @@ pub fn read_result(dir: &Path, cell: &Cell) -> Result<Option<CellResult>> {
         ns_per_step: rec.ns_per_step.0,
         info: Arc::new(rec.info.into()),
         strata: rec.strata.map(Into::into),
+        per_horizon: rec.per_horizon,
     }))
 }
 

@@ -129,6 +129,10 @@ pub struct CellRecord {
     /// and in older files.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strata: Option<StrataRecord>,
+    /// Coverage of each future step j by the step-j region (SPEC §7
+    /// `coverage_per_horizon`); absent without an estimator and in older files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub per_horizon: Option<Vec<f64>>,
 }
 
 /// One bin of a stratified coverage, as stored: its key range, size and coverage.

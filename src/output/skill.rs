@@ -131,6 +131,7 @@ mod tests {
             ns_per_step: None,
             info: Arc::new(Default::default()),
             strata: None,
+            per_horizon: None,
         }
     }
 

@@ -122,6 +122,7 @@ impl RunWriter {
             ns_per_step: records::Metric(r.ns_per_step),
             info: r.info.as_ref().into(),
             strata: r.strata.as_ref().map(Into::into),
+            per_horizon: r.per_horizon.clone(),
         };
         let v = records::canonical(&rec).map_err(|e| format_err(&path, e))?;
         write_text(&path, &(v.to_string() + "\n"))

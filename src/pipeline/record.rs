@@ -26,6 +26,9 @@ pub struct CellResult {
     /// Coverage by sigma and by speed quintile (`result.json` only); `None` without
     /// an estimator.
     pub strata: Option<metrics::uq::Strata>,
+    /// Coverage of each future step j (point j in the step-j region), `result.json`
+    /// only; `None` without an estimator.
+    pub per_horizon: Option<Vec<f64>>,
 }
 
 /// Per-step output of one cell (SPEC §8 `steps.parquet`).
@@ -90,6 +93,7 @@ fn record_cell(
     let mut calibration: Option<(Calibration, &[f64], Vec<f64>)> = None;
     let mut gallery = None;
     let mut strata = None;
+    let mut per_horizon = None;
     if let (Some(si), Some(sigma)) = (si, &inf.test.sigma) {
         let retention = shared.retention(inf, sigma);
         let mut cal = ctx.plugin("calibrator", &c.calibrator, c, |s, b| {
@@ -118,13 +122,11 @@ fn record_cell(
         m.extend(uq);
         let view = stream_view(inf.test.data, &inf.test.preds, sigma);
         let areas = area_stream(scored.region.as_ref(), &view, &q.thresholds);
-        m.extend(region_metrics(
-            c.alpha,
-            &areas,
-            &scored.test_steps,
-            &q.thresholds,
-            view.pred_len(),
-        ));
+        m.extend(area_metrics(&areas, &q.thresholds, view.pred_len()));
+        let j = view.pred_len();
+        let per = metrics::region::coverage_per_horizon(&scored.test_steps, &q.thresholds, j);
+        m.extend(metrics::region::horizon_metrics(&per, c.alpha));
+        per_horizon = Some(per);
         m.extend(retention);
         strata = Some(st);
         let (data, preds) = (inf.test.data, &inf.test.preds);
@@ -143,6 +145,7 @@ fn record_cell(
         ns_per_step: calibration.as_ref().map(|(q, _, _)| q.ns_per_step),
         info: inf.info.clone(),
         strata,
+        per_horizon,
     };
     let steps = StepColumns {
         data: inf.test.data,
@@ -222,9 +225,6 @@ fn stream_view<'a>(
 }
 
 /// Area and per-horizon coverage of one cell (SPEC §7, region size).
-fn region_metrics(alpha: f64, areas: &[f64], steps: &[f64], q: &[f64], j: usize) -> Metrics {
-    let mut m = metrics::region::area_metrics(areas, q, j);
-    let per = metrics::region::coverage_per_horizon(steps, q, j);
-    m.extend(metrics::region::horizon_metrics(&per, alpha));
-    m
+fn area_metrics(areas: &[f64], q: &[f64], j: usize) -> Metrics {
+    metrics::region::area_metrics(areas, q, j)
 }
