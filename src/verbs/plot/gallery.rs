@@ -4,7 +4,7 @@
 //! (black, dots at the drawn steps), the K modes (thin, the top mode solid) and every
 //! region's calibrated set at a third, two thirds and all of the horizon, one colour
 //! per region. Drawn from `cells/<id>/gallery.json`.
-use super::{atomic_image, colour};
+use super::{colour, titled, write_figure, Figure};
 use crate::config::{Cell, Experiment};
 use crate::pipeline::gallery::{Gallery, GallerySample, ShapeRecord};
 use plotters::coord::Shift;
@@ -216,42 +216,29 @@ fn figure<DB: DrawingBackend>(
     root.present().map_err(|e| e.to_string())
 }
 
+struct GalleryFigure<'a> {
+    title: &'a str,
+    entries: &'a [(String, Gallery)],
+}
+
+impl Figure for GalleryFigure<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        figure(root, self.title, self.entries)
+    }
+}
+
 /// Write `plots/gallery-<n>.svg` (and `.png` with a font) per group; returns the files.
 pub fn plot_gallery(dir: &Path, exp: &Experiment, png: bool) -> Result<Vec<PathBuf>, String> {
     let mut written = Vec::new();
     for (g, (key, entries)) in groups(dir, exp)?.iter().enumerate() {
-        let others: Vec<String> = key.iter().map(|(a, v)| format!("{a}={v}")).collect();
-        let title = format!(
-            "{} — calibrated regions at 1/3, 2/3 and 3/3 of the horizon{}",
-            exp.name,
-            if others.is_empty() {
-                String::new()
-            } else {
-                format!(" ({})", others.join(", "))
-            }
-        );
-        let svg = dir.join("plots").join(format!("gallery-{:02}.svg", g + 1));
-        std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
-        let size = (1500, 1000);
-        atomic_image(&svg, |p| {
-            figure(
-                SVGBackend::new(p, size).into_drawing_area(),
-                &title,
-                entries,
-            )
-        })?;
-        written.push(svg.clone());
-        if png {
-            let png = svg.with_extension("png");
-            atomic_image(&png, |p| {
-                figure(
-                    BitMapBackend::new(p, size).into_drawing_area(),
-                    &title,
-                    entries,
-                )
-            })?;
-            written.push(png);
-        }
+        let what = "calibrated regions at 1/3, 2/3 and 3/3 of the horizon";
+        let title = titled(&exp.name, what, key);
+        let fig = GalleryFigure {
+            title: &title,
+            entries,
+        };
+        let stem = format!("gallery-{:02}", g + 1);
+        written.extend(write_figure(dir, &stem, (1500, 1000), png, &fig)?);
     }
     Ok(written)
 }

@@ -228,6 +228,83 @@ fn figure<DB: DrawingBackend>(
     root.present().map_err(|e| e.to_string())
 }
 
+/// A figure that draws on any plotters backend (SVG always, PNG with a font).
+trait Figure {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>;
+}
+
+/// Write `plots/<stem>.svg`, and `.png` when `png` (a font is available), each
+/// atomically; returns the files written.
+fn write_figure(
+    dir: &Path,
+    stem: &str,
+    size: (u32, u32),
+    png: bool,
+    fig: &impl Figure,
+) -> Result<Vec<PathBuf>, String> {
+    let svg = dir.join("plots").join(format!("{stem}.svg"));
+    std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
+    atomic_image(&svg, |p| {
+        fig.draw(SVGBackend::new(p, size).into_drawing_area())
+    })?;
+    let mut written = vec![svg.clone()];
+    if png {
+        let png = svg.with_extension("png");
+        atomic_image(&png, |p| {
+            fig.draw(BitMapBackend::new(p, size).into_drawing_area())
+        })?;
+        written.push(png);
+    }
+    Ok(written)
+}
+
+/// `<run> — <what> (a=v, b=w)`: a figure's title from the run's name and the axes its
+/// group shares.
+fn titled(run: &str, what: &str, key: &[(String, String)]) -> String {
+    let others: Vec<String> = key.iter().map(|(a, v)| format!("{a}={v}")).collect();
+    match others.is_empty() {
+        true => format!("{run} — {what}"),
+        false => format!("{run} — {what} ({})", others.join(", ")),
+    }
+}
+
+/// The cells grouped by every axis but `except`, in order of first appearance: (the
+/// axes the group shares, its cells).
+type CellGroup<'a> = (Vec<(String, String)>, Vec<&'a Cell>);
+
+fn cells_by<'a>(exp: &'a Experiment, except: &[&str]) -> Vec<CellGroup<'a>> {
+    let mut out: Vec<CellGroup> = Vec::new();
+    for c in &exp.cells {
+        let key: Vec<(String, String)> = c
+            .axes
+            .iter()
+            .filter(|(a, _)| !except.contains(&a.as_str()))
+            .cloned()
+            .collect();
+        match out.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, cells)) => cells.push(c),
+            None => out.push((key, vec![c])),
+        }
+    }
+    out
+}
+
+/// The rolling-coverage figure of one training group.
+struct GroupFigure<'a> {
+    title: &'a str,
+    series: &'a [Series],
+    len: usize,
+    alpha: f64,
+    change_points: &'a [usize],
+}
+
+impl Figure for GroupFigure<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        let s = self;
+        figure(root, s.title, s.series, s.len, s.alpha, s.change_points)
+    }
+}
+
 /// Write `plots/group-<n>.svg` (and `.png`) for every training group of a run whose
 /// cells have steps; returns the files written.
 pub fn plot_run(
@@ -243,34 +320,28 @@ pub fn plot_run(
             continue;
         }
         let c0 = &cells[0];
-        let others: Vec<String> = c0
+        let key: Vec<(String, String)> = c0
             .axes
             .iter()
             .filter(|(a, _)| a != "calibrator")
-            .map(|(a, v)| format!("{a}={v}"))
+            .cloned()
             .collect();
-        let title = match others.is_empty() {
-            true => format!("{} — group {}", exp.name, g + 1),
-            false => format!("{} — group {} ({})", exp.name, g + 1, others.join(", ")),
+        let title = titled(&exp.name, &format!("group {}", g + 1), &key);
+        let fig = GroupFigure {
+            title: &title,
+            series: &series,
+            len,
+            alpha: c0.config.alpha,
+            change_points,
         };
-        let alpha = c0.config.alpha;
-        let svg = dir.join("plots").join(format!("group-{:02}.svg", g + 1));
-        std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
-        let draw_svg = |p: &Path| {
-            let area = SVGBackend::new(p, (1100, 1000)).into_drawing_area();
-            figure(area, &title, &series, len, alpha, change_points)
-        };
-        atomic_image(&svg, draw_svg)?;
-        written.push(svg.clone());
-        if font.is_some() {
-            let png = svg.with_extension("png");
-            let draw_png = |p: &Path| {
-                let area = BitMapBackend::new(p, (1100, 1000)).into_drawing_area();
-                figure(area, &title, &series, len, alpha, change_points)
-            };
-            atomic_image(&png, draw_png)?;
-            written.push(png);
-        }
+        let stem = format!("group-{:02}", g + 1);
+        written.extend(write_figure(
+            dir,
+            &stem,
+            (1100, 1000),
+            font.is_some(),
+            &fig,
+        )?);
     }
     written.extend(reliability::plot_reliability(dir, exp, font.is_some())?);
     written.extend(gallery::plot_gallery(dir, exp, font.is_some())?);

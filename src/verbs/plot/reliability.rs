@@ -12,7 +12,7 @@
 //! exactly each coordinate's standard deviation still lies below the diagonal (p^{2J}
 //! for `box` with independent errors): compare the estimators' lines with each other;
 //! the diagonal marks the per-coordinate level, not their ideal.
-use super::{atomic_image, colour};
+use super::{cells_by, colour, titled, write_figure, Figure};
 use crate::config::{Cell, Experiment};
 use crate::metrics::uq::{raw_coverage, reliability_levels};
 use plotters::coord::Shift;
@@ -27,27 +27,6 @@ fn axis<'a>(c: &'a Cell, name: &str) -> Option<&'a str> {
         .iter()
         .find(|(a, _)| a == name)
         .map(|(_, v)| v.as_str())
-}
-
-/// The cells grouped by every axis but the estimator and the calibrator, in order of
-/// first appearance: (the group's other axes, its cells).
-type Group<'a> = (Vec<(String, String)>, Vec<&'a Cell>);
-
-fn groups(exp: &Experiment) -> Vec<Group<'_>> {
-    let mut out: Vec<Group> = Vec::new();
-    for c in &exp.cells {
-        let key: Vec<(String, String)> = c
-            .axes
-            .iter()
-            .filter(|(a, _)| a != "estimator" && a != "calibrator")
-            .cloned()
-            .collect();
-        match out.iter_mut().find(|(k, _)| *k == key) {
-            Some((_, cells)) => cells.push(c),
-            None => out.push((key, vec![c])),
-        }
-    }
-    out
 }
 
 /// One line per estimator of a group: the first of its cells with calibrated steps.
@@ -122,48 +101,36 @@ fn figure<DB: DrawingBackend>(
     root.present().map_err(|e| e.to_string())
 }
 
+struct Reliability<'a> {
+    title: &'a str,
+    lines: &'a [Line],
+}
+
+impl Figure for Reliability<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        figure(root, self.title, self.lines)
+    }
+}
+
 /// Write `plots/reliability-<n>.svg` (and `.png` with a font) per group; returns the
 /// files written.
 pub fn plot_reliability(dir: &Path, exp: &Experiment, png: bool) -> Result<Vec<PathBuf>, String> {
     let mut written = Vec::new();
-    for (g, (key, cells)) in groups(exp).iter().enumerate() {
+    for (g, (key, cells)) in cells_by(exp, &["estimator", "calibrator"])
+        .iter()
+        .enumerate()
+    {
         let lines = lines(dir, cells)?;
         if lines.is_empty() {
             continue;
         }
-        let others: Vec<String> = key.iter().map(|(a, v)| format!("{a}={v}")).collect();
-        let title = format!(
-            "{} — reliability of raw sigma{}",
-            exp.name,
-            if others.is_empty() {
-                String::new()
-            } else {
-                format!(" ({})", others.join(", "))
-            }
-        );
-        let svg = dir
-            .join("plots")
-            .join(format!("reliability-{:02}.svg", g + 1));
-        std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
-        atomic_image(&svg, |p| {
-            figure(
-                SVGBackend::new(p, (800, 650)).into_drawing_area(),
-                &title,
-                &lines,
-            )
-        })?;
-        written.push(svg.clone());
-        if png {
-            let png = svg.with_extension("png");
-            atomic_image(&png, |p| {
-                figure(
-                    BitMapBackend::new(p, (800, 650)).into_drawing_area(),
-                    &title,
-                    &lines,
-                )
-            })?;
-            written.push(png);
-        }
+        let title = titled(&exp.name, "reliability of raw sigma", key);
+        let fig = Reliability {
+            title: &title,
+            lines: &lines,
+        };
+        let stem = format!("reliability-{:02}", g + 1);
+        written.extend(write_figure(dir, &stem, (800, 650), png, &fig)?);
     }
     Ok(written)
 }

@@ -5,7 +5,7 @@
 //! when samples are retained by ascending sigma — with the oracle ordering (by the
 //! error itself) and the random one (a straight line) for reference. Read from the
 //! cells' `steps.parquet` (`sigma`, `min_ade_1`: the top mode's ADE).
-use super::{atomic_image, colour};
+use super::{cells_by, colour, titled, write_figure, Figure};
 use crate::config::{Cell, Experiment};
 use crate::metrics::region::retention_curve;
 use plotters::coord::Shift;
@@ -23,25 +23,6 @@ fn thin(curve: &[f64]) -> Vec<(f64, f64)> {
         .chain(std::iter::once(n))
         .map(|k| (k as f64 / n as f64, curve[k.min(curve.len() - 1)]))
         .collect()
-}
-
-type Group<'a> = (Vec<(String, String)>, Vec<&'a Cell>);
-
-fn groups(exp: &Experiment) -> Vec<Group<'_>> {
-    let mut out: Vec<Group> = Vec::new();
-    for c in &exp.cells {
-        let key: Vec<(String, String)> = c
-            .axes
-            .iter()
-            .filter(|(a, _)| !["estimator", "calibrator", "region", "score"].contains(&a.as_str()))
-            .cloned()
-            .collect();
-        match out.iter_mut().find(|(k, _)| *k == key) {
-            Some((_, cells)) => cells.push(c),
-            None => out.push((key, vec![c])),
-        }
-    }
-    out
 }
 
 /// One curve per estimator of a group (its first cell with sigma and a top-mode ADE),
@@ -141,49 +122,36 @@ fn figure<DB: DrawingBackend>(
     root.present().map_err(|e| e.to_string())
 }
 
+struct Retention<'a> {
+    title: &'a str,
+    curves: &'a [Curve],
+}
+
+impl Figure for Retention<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        figure(root, self.title, self.curves)
+    }
+}
+
 /// Write `plots/retention-<n>.svg` (and `.png` with a font) per group; returns the
 /// files written.
 pub fn plot_retention(dir: &Path, exp: &Experiment, png: bool) -> Result<Vec<PathBuf>, String> {
     let mut written = Vec::new();
-    for (g, (key, cells)) in groups(exp).iter().enumerate() {
+    for (g, (key, cells)) in cells_by(exp, &["estimator", "calibrator", "region", "score"])
+        .iter()
+        .enumerate()
+    {
         let curves = curves(dir, cells)?;
         if curves.is_empty() {
             continue;
         }
-        let others: Vec<String> = key.iter().map(|(a, v)| format!("{a}={v}")).collect();
-        let title = format!(
-            "{} — retention of the top-mode ADE by sigma{}",
-            exp.name,
-            if others.is_empty() {
-                String::new()
-            } else {
-                format!(" ({})", others.join(", "))
-            }
-        );
-        let svg = dir
-            .join("plots")
-            .join(format!("retention-{:02}.svg", g + 1));
-        std::fs::create_dir_all(svg.parent().unwrap_or(dir)).map_err(|e| e.to_string())?;
-        let size = (800, 650);
-        atomic_image(&svg, |p| {
-            figure(
-                SVGBackend::new(p, size).into_drawing_area(),
-                &title,
-                &curves,
-            )
-        })?;
-        written.push(svg.clone());
-        if png {
-            let png = svg.with_extension("png");
-            atomic_image(&png, |p| {
-                figure(
-                    BitMapBackend::new(p, size).into_drawing_area(),
-                    &title,
-                    &curves,
-                )
-            })?;
-            written.push(png);
-        }
+        let title = titled(&exp.name, "retention of the top-mode ADE by sigma", key);
+        let fig = Retention {
+            title: &title,
+            curves: &curves,
+        };
+        let stem = format!("retention-{:02}", g + 1);
+        written.extend(write_figure(dir, &stem, (800, 650), png, &fig)?);
     }
     Ok(written)
 }
