@@ -268,6 +268,59 @@ fn titled(run: &str, what: &str, key: &[(String, String)]) -> String {
     }
 }
 
+/// One line of a [`LineChart`]: label, points, colour.
+type ChartLine = (String, Vec<(f64, f64)>, RGBAColor);
+
+/// A line chart with a legend in the upper left: the reliability and retention
+/// figures. `lines` are (label, points, colour), drawn and listed in order.
+struct LineChart<'a> {
+    title: &'a str,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+    y_label_area: u32,
+    x_desc: &'a str,
+    y_desc: &'a str,
+    lines: Vec<ChartLine>,
+}
+
+impl Figure for LineChart<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+        root.fill(&WHITE).map_err(err)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(self.title, ("sans-serif", 18))
+            .margin(12)
+            .margin_right(30)
+            .x_label_area_size(40)
+            .y_label_area_size(self.y_label_area)
+            .build_cartesian_2d(self.x.clone(), self.y.clone())
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc(self.x_desc)
+            .y_desc(self.y_desc)
+            .light_line_style(WHITE)
+            .draw()
+            .map_err(err)?;
+        for (label, pts, c) in &self.lines {
+            let c = *c;
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+                .map_err(err)?
+                .label(label.clone())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK.mix(0.3))
+            .position(SeriesLabelPosition::UpperLeft)
+            .draw()
+            .map_err(err)?;
+        root.present().map_err(|e| e.to_string())
+    }
+}
+
 /// The cells grouped by every axis but `except`, in order of first appearance: (the
 /// axes the group shares, its cells).
 type CellGroup<'a> = (Vec<(String, String)>, Vec<&'a Cell>);

@@ -12,10 +12,9 @@
 //! exactly each coordinate's standard deviation still lies below the diagonal (p^{2J}
 //! for `box` with independent errors): compare the estimators' lines with each other;
 //! the diagonal marks the per-coordinate level, not their ideal.
-use super::{cells_by, colour, titled, write_figure, Figure};
+use super::{cells_by, colour, titled, write_figure, LineChart};
 use crate::config::{Cell, Experiment};
 use crate::metrics::uq::{raw_coverage, reliability_levels};
-use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -53,62 +52,25 @@ fn lines(dir: &Path, cells: &[&Cell]) -> Result<Vec<Line>, String> {
     Ok(out)
 }
 
-fn figure<DB: DrawingBackend>(
-    root: DrawingArea<DB, Shift>,
-    title: &str,
-    lines: &[Line],
-) -> Result<(), String> {
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
-    root.fill(&WHITE).map_err(err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
-        .margin(12)
-        .margin_right(30)
-        .x_label_area_size(40)
-        .y_label_area_size(56)
-        .build_cartesian_2d(0.5f64..1.0f64, 0f64..1f64)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc("nominal level p of f ± z_p·sigma per coordinate")
-        .y_desc("share of test steps with score ≤ z_p")
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(err)?;
-    chart
-        .draw_series(LineSeries::new(
-            [(0.5, 0.5), (1.0, 1.0)],
-            BLACK.stroke_width(2),
-        ))
-        .map_err(err)?
-        .label("diagonal (per-coordinate level)")
-        .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLACK.stroke_width(2)));
-    for (i, (label, pts)) in lines.iter().enumerate() {
-        let c = colour(i);
-        chart
-            .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
-            .map_err(err)?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2)));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.3))
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(|e| e.to_string())
-}
-
-struct Reliability<'a> {
-    title: &'a str,
-    lines: &'a [Line],
-}
-
-impl Figure for Reliability<'_> {
-    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
-        figure(root, self.title, self.lines)
+/// The reliability figure: the diagonal, then one line per estimator.
+fn chart<'a>(title: &'a str, lines: &[Line]) -> LineChart<'a> {
+    let diagonal = (
+        "diagonal (per-coordinate level)".to_string(),
+        vec![(0.5, 0.5), (1.0, 1.0)],
+        BLACK.to_rgba(),
+    );
+    let estimators = lines
+        .iter()
+        .enumerate()
+        .map(|(i, (label, pts))| (label.clone(), pts.clone(), colour(i)));
+    LineChart {
+        title,
+        x: 0.5..1.0,
+        y: 0.0..1.0,
+        y_label_area: 56,
+        x_desc: "nominal level p of f ± z_p·sigma per coordinate",
+        y_desc: "share of test steps with score ≤ z_p",
+        lines: std::iter::once(diagonal).chain(estimators).collect(),
     }
 }
 
@@ -125,10 +87,7 @@ pub fn plot_reliability(dir: &Path, exp: &Experiment, png: bool) -> Result<Vec<P
             continue;
         }
         let title = titled(&exp.name, "reliability of raw sigma", key);
-        let fig = Reliability {
-            title: &title,
-            lines: &lines,
-        };
+        let fig = chart(&title, &lines);
         let stem = format!("reliability-{:02}", g + 1);
         written.extend(write_figure(dir, &stem, (800, 650), png, &fig)?);
     }

@@ -5,10 +5,9 @@
 //! when samples are retained by ascending sigma — with the oracle ordering (by the
 //! error itself) and the random one (a straight line) for reference. Read from the
 //! cells' `steps.parquet` (`sigma`, `min_ade_1`: the top mode's ADE).
-use super::{cells_by, colour, titled, write_figure, Figure};
+use super::{cells_by, colour, titled, write_figure, LineChart};
 use crate::config::{Cell, Experiment};
 use crate::metrics::region::retention_curve;
-use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -72,64 +71,35 @@ fn curves(dir: &Path, cells: &[&Cell]) -> Result<Vec<Curve>, String> {
     Ok(out)
 }
 
-fn figure<DB: DrawingBackend>(
-    root: DrawingArea<DB, Shift>,
-    title: &str,
-    curves: &[Curve],
-) -> Result<(), String> {
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
-    root.fill(&WHITE).map_err(err)?;
+/// The retention figure: one line per estimator, then the oracle (black) and the
+/// random ordering (grey).
+fn chart<'a>(title: &'a str, curves: &[Curve]) -> LineChart<'a> {
     let top = curves
         .iter()
         .flat_map(|(_, p)| p.iter().map(|x| x.1))
         .fold(0.0f64, f64::max)
         .max(1e-9);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
-        .margin(12)
-        .margin_right(30)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..1f64, 0f64..top * 1.05)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc("fraction of test samples retained (ascending sigma)")
-        .y_desc("Σ top-mode ADE of the retained / N (m)")
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(err)?;
     let n = curves.len();
-    for (i, (label, pts)) in curves.iter().enumerate() {
-        let c = match n - i {
-            2 => BLACK.to_rgba(),
-            1 => RGBColor(150, 150, 150).to_rgba(),
-            _ => colour(i),
-        };
-        chart
-            .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
-            .map_err(err)?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], c.stroke_width(2)));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.3))
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(|e| e.to_string())
-}
-
-struct Retention<'a> {
-    title: &'a str,
-    curves: &'a [Curve],
-}
-
-impl Figure for Retention<'_> {
-    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
-        figure(root, self.title, self.curves)
+    let lines = curves
+        .iter()
+        .enumerate()
+        .map(|(i, (label, pts))| {
+            let c = match n - i {
+                2 => BLACK.to_rgba(),
+                1 => RGBColor(150, 150, 150).to_rgba(),
+                _ => colour(i),
+            };
+            (label.clone(), pts.clone(), c)
+        })
+        .collect();
+    LineChart {
+        title,
+        x: 0.0..1.0,
+        y: 0.0..top * 1.05,
+        y_label_area: 60,
+        x_desc: "fraction of test samples retained (ascending sigma)",
+        y_desc: "Σ top-mode ADE of the retained / N (m)",
+        lines,
     }
 }
 
@@ -146,10 +116,7 @@ pub fn plot_retention(dir: &Path, exp: &Experiment, png: bool) -> Result<Vec<Pat
             continue;
         }
         let title = titled(&exp.name, "retention of the top-mode ADE by sigma", key);
-        let fig = Retention {
-            title: &title,
-            curves: &curves,
-        };
+        let fig = chart(&title, &curves);
         let stem = format!("retention-{:02}", g + 1);
         written.extend(write_figure(dir, &stem, (800, 650), png, &fig)?);
     }
