@@ -1,9 +1,8 @@
 //! `gpr`'s inputs: flattened, standardised histories (`standardise`) and, with
 //! `scale_features`, the two globally standardised scale features that per-sample
 //! standardisation removes — log of the last displacement (speed) and log of the mean
-//! second difference (roughness). Whole streams (fit, sigma) are standardised by an
-//! f64 host loop, joint training's minibatches by its libtorch twin: they agree up to
-//! the last bit, which the trained results depend on (issue 20).
+//! second difference (roughness). One path serves the whole-stream inputs (fit, sigma)
+//! and the minibatches of joint training alike.
 use super::f64s;
 use super::params::{Resolved, Standardise};
 use cuqds_contract::{Trajectories, D};
@@ -53,26 +52,24 @@ impl Features {
     /// The inputs `[N, F]` f64 of a whole stream (F = L·D, + 2 scale features), on
     /// `device`.
     pub fn of(&self, data: &Trajectories, device: Device) -> Tensor {
-        let (n, l) = (data.len() as i64, data.obs_len);
-        let global = self.global.as_ref();
-        let x = standardise(&data.history, l, self.standardise, self.eps, global);
-        let x = Tensor::from_slice(&x)
-            .view([n, (l * D) as i64])
-            .to_device(device);
-        if !self.scale_features {
-            return x;
-        }
-        let h = Tensor::from_slice(&data.history)
-            .view([n, l as i64, D as i64])
-            .to_device(device);
-        Tensor::cat(&[x, self.scale_features(&h)], 1)
+        let shape = [data.len() as i64, data.obs_len as i64, D as i64];
+        self.of_batch(
+            &Tensor::from_slice(&data.history)
+                .view(shape)
+                .to_device(device),
+        )
     }
 
     /// The inputs `[B, F]` f64 of histories `[B, L, 2]` (any float kind and device).
+    /// Standardisation runs on the host, in f64 and in time order ([`standardise`]):
+    /// libtorch's reductions round differently, and the golden sigma of `variant:
+    /// paper` pins these values.
     pub fn of_batch(&self, history: &Tensor) -> Tensor {
         let h = history.to_kind(Kind::Double);
-        let x = standardise_batch(&h, self.standardise, self.eps, self.global.as_ref());
-        let x = x.reshape([h.size()[0], -1]);
+        let (b, l) = (h.size()[0], h.size()[1] as usize);
+        let global = self.global.as_ref();
+        let x = standardise(&f64s(&h), l, self.standardise, self.eps, global);
+        let x = Tensor::from_slice(&x).view([b, -1]).to_device(h.device());
         if self.scale_features {
             Tensor::cat(&[x, self.scale_features(&h)], 1)
         } else {
@@ -133,30 +130,6 @@ pub fn standardise(
         _ => {}
     }
     out
-}
-
-/// TWO PATHS (kept for now): the tensor twin of [`standardise`] for joint training's
-/// minibatches `[B, L, D]`; equal up to rounding (libtorch's reductions).
-fn standardise_batch(
-    h: &Tensor,
-    mode: Standardise,
-    eps: f64,
-    global: Option<&(Vec<f64>, Vec<f64>)>,
-) -> Tensor {
-    match (mode, global) {
-        (Standardise::PerSample, _) => {
-            let mean = h.mean_dim(1, true, Kind::Double);
-            let std = (h - &mean).square().mean_dim(1, true, Kind::Double).sqrt() + eps;
-            (h - mean) / std
-        }
-        (Standardise::Global, Some((mean, std))) => {
-            let (dev, shape) = (h.device(), h.size());
-            let m = Tensor::from_slice(mean).to_device(dev).view(&shape[1..]);
-            let s = Tensor::from_slice(std).to_device(dev).view(&shape[1..]) + eps;
-            (h - m) / s
-        }
-        _ => h.shallow_clone(),
-    }
 }
 
 /// Feature means and stds over rows (for `standardise: global`).

@@ -348,10 +348,10 @@ mod tests {
             for (u, v) in a.iter().zip(&b) {
                 prop_assert!((u - v).abs() <= 1e-9 * v.abs(), "train {u} vs test {v}");
             }
-            // The minibatch inputs of joint training are the same features.
+            // The minibatch inputs of joint training are the same features (one path).
             let h = Tensor::from_slice(&data.history).view([120, 8, 2]);
             let diff = (g.features.of_batch(&h) - &x).abs().max().double_value(&[]);
-            prop_assert!(diff < 1e-9, "batch inputs differ by {diff}");
+            prop_assert!(diff == 0.0, "batch inputs differ by {diff}");
         }
     }
 
