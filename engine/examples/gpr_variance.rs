@@ -49,7 +49,7 @@ fn time_on(device: Device, x: &[Tensor; 4], repeat: usize) -> Res<(f64, Tensor)>
     let mut best = f64::INFINITY;
     for _ in 0..repeat {
         let t0 = Instant::now();
-        std::hint::black_box(run()?);
+        drop(std::hint::black_box(run()?));
         sync(device);
         best = best.min(t0.elapsed().as_secs_f64() * 1e3);
     }
@@ -62,8 +62,15 @@ fn parse() -> Res<(bool, usize)> {
     while let Some(a) = args.next() {
         match (a.as_str(), args.next()) {
             ("--device", Some(d)) if d == "cpu" || d == "cuda" => cuda = d == "cuda",
-            ("--repeat", Some(r)) => repeat = r.parse().map_err(|e| format!("--repeat {r}: {e}"))?,
-            _ => return Err(format!("usage: gpr_variance [--device cpu|cuda] [--repeat R] (got `{a}`)").into()),
+            ("--repeat", Some(r)) => {
+                repeat = r.parse().map_err(|e| format!("--repeat {r}: {e}"))?
+            }
+            _ => {
+                return Err(format!(
+                    "usage: gpr_variance [--device cpu|cuda] [--repeat R] (got `{a}`)"
+                )
+                .into())
+            }
         }
     }
     Ok((cuda, repeat.max(1)))

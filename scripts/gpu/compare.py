@@ -97,7 +97,7 @@ def cmd_run(records, check, leg, run_dir, rest):
         return emit(records, check, leg, "FAIL", "; ".join(bad[:8]), figures)
     first = cells[0]["metrics"]
     shown = ", ".join(f"{m} {first[m]:.4g}" for m in names[:4])
-    if trainings and finite(trainings[0].get("samples_per_second")):
+    if trainings and finite(trainings[0].get("samples_per_second")) and trainings[0]["samples_per_second"] > 0:
         shown += f"; training {trainings[0]['samples_per_second']:.0f} samples/s on {trainings[0].get('device')}"
     if against:
         shown += " (every cell within tolerance of the CPU run)"

@@ -19,7 +19,9 @@
 # Every log (run.log, one log per check) and gpu-check.json (every figure) go to $OUT
 # when it is set, else to CUQDS_GPU_CHECK_OUT, else to gpu-bundle/out/; the runs go to
 # a temporary directory (CUQDS_GPU_CHECK_WORK). CUQDS_GPU_CHECK_SECONDS (default 500)
-# bounds the whole check. Last lines: "N passed, N failed" and "gpu-check: PASS|FAIL"
+# bounds the whole check; each leg has its own bound (a few minutes at most on 16 cores),
+# which CUQDS_GPU_CHECK_SLOWER (default 1) multiplies for a slow machine, such as the
+# 2-core development machine of the dry run. Last lines: "N passed, N failed" and "gpu-check: PASS|FAIL"
 # (exit status 0 / 1).
 set -uo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
@@ -70,7 +72,7 @@ fi
 # $WORK/CHECK-LEG.out, both into $LOGS/CHECK.log; WALL is its wall time in seconds. A
 # failure (or the time-out, status 124) is recorded and returned.
 leg() {
-  local check=$1 name=$2 cap=$3 left
+  local check=$1 name=$2 cap=$(($3 * ${CUQDS_GPU_CHECK_SLOWER:-1})) left
   shift 3
   left=$((DEADLINE - $(date +%s)))
   [ "$left" -lt "$cap" ] && cap=$left

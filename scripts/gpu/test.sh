@@ -26,9 +26,14 @@ ok() {
 }
 finish() {
   echo "$pass passed, $fail failed"
+  [ "$fail" = 0 ] && rm -rf "$T"
   [ "$fail" = 0 ]
   exit $?
 }
+# The dry run is on the 2-core development machine, often shared: wider limits per
+# leg than on the GPU machine's 16 cores (run.sh's CUQDS_GPU_CHECK_SLOWER).
+export CUQDS_GPU_CHECK_SLOWER="${CUQDS_GPU_CHECK_SLOWER:-4}"
+export CUQDS_GPU_CHECK_SECONDS="${CUQDS_GPU_CHECK_SECONDS:-3000}"
 
 # --- the judge, on made-up runs ---
 fake_run() { # DIR DEVICE MIN_ADE_1 CR
@@ -84,7 +89,7 @@ done
 ok $? "cuqds-engine needs libtorch_cuda.so"
 
 # The dry run: the venv's python3 first on PATH, as on the image.
-PATH="$ROOT/$VENV/bin:$PATH" CUQDS_GPU_CHECK_OUT="$T/out" OUT='' bash "$BUNDLE/run.sh" >"$T/dry.log" 2>&1
+PATH="$ROOT/$VENV/bin:$PATH" CUQDS_GPU_CHECK_OUT="$T/out" CUQDS_GPU_CHECK_WORK="$T/work" OUT='' bash "$BUNDLE/run.sh" >"$T/dry.log" 2>&1
 rc=$?
 cat "$T/dry.log"
 has_gpu=$("$VENV/bin/python3" -W ignore -c 'import torch; print(int(torch.cuda.is_available()))')
@@ -111,7 +116,7 @@ ok $? "$n files in the output folder, no subfolder (a device call brings back 8)
 if [ -x /work/main/.venv/bin/python3 ] || [ -x .venv/bin/python3 ]; then
   other=.venv/bin
   [ -x "$other/python3" ] || other=/work/main/.venv/bin
-  PATH="$(cd "$other" && pwd):$PATH" CUQDS_GPU_CHECK_OUT="$T/out2" OUT='' bash "$BUNDLE/run.sh" >"$T/wrong.log" 2>&1
+  PATH="$(cd "$other" && pwd):$PATH" CUQDS_GPU_CHECK_OUT="$T/out2" CUQDS_GPU_CHECK_WORK="$T/work2" OUT='' bash "$BUNDLE/run.sh" >"$T/wrong.log" 2>&1
   [ $? = 1 ] && grep -q "the bundle is linked against libtorch 2.11.0" "$T/wrong.log"
   ok $? "with another torch the bundle refuses: $(head -n 1 "$T/wrong.log")"
 fi
