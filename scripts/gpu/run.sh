@@ -58,7 +58,8 @@ fi
 export LD_LIBRARY_PATH="$TORCH_DIR/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 GPU="$("$PY" -W ignore -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "")' 2>/dev/null)"
 echo "gpu-check: $(head -n 2 "$HERE/MANIFEST" | tail -n 1); torch $HAVE at $TORCH_DIR"
-echo "gpu-check: GPU: ${GPU:-none (torch.cuda.is_available() is false)}; $(nproc) CPU cores"
+CORES="$(nproc --all) CPU cores${OMP_NUM_THREADS:+, OMP_NUM_THREADS=$OMP_NUM_THREADS}"
+echo "gpu-check: GPU: ${GPU:-none (torch.cuda.is_available() is false)}; $CORES"
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 "$BIN/cuqds" info >"$WORK/info.txt" 2>&1
 cat "$WORK/info.txt"
@@ -143,5 +144,5 @@ done
 
 echo "gpu-check: the checks took $(($(date +%s) - START)) s; logs and gpu-check.json in $LOGS, runs in $WORK"
 judge report "$LOGS/gpu-check.json" "gpu=${GPU:-none}" "torch=$HAVE" "torch_dir=$TORCH_DIR" \
-  "engine_cuda=${ENGINE_CUDA:-unknown}" "cores=$(nproc)" "seconds=$(($(date +%s) - START))" \
+  "engine_cuda=${ENGINE_CUDA:-unknown}" "cores=$CORES" "seconds=$(($(date +%s) - START))" \
   "bundle=$(head -n 2 "$HERE/MANIFEST" | tail -n 1)" "work=$WORK"
