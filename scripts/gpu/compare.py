@@ -78,7 +78,9 @@ def cmd_run(records, check, leg, run_dir, rest):
            if not finite(c["metrics"].get(m))]
     if not cells:
         bad.append("summary.json has no cells")
-    if device and trainings and any(t.get("device") != device for t in trainings):
+    # train.json names the device as the engine resolved it: "cpu", "cuda:0".
+    on = lambda t: str(t.get("device")).split(":")[0]
+    if device and trainings and any(on(t) != device for t in trainings):
         bad.append(f"trained on {[t.get('device') for t in trainings]}, expected {device}")
     if against and not bad:
         try:

@@ -130,11 +130,11 @@ done
 TE_TOL="min_ade_1:0.0001:0 min_ade_6:0.0001:0 min_fde_6:0.0001:0 cr:0:0.002"
 for dev in $(devices); do
   skip_cuda "$dev" torch_export && continue
-  leg torch_export "export-$dev" 150 "$PY" "$HERE/export_model.py" --out "$WORK/export-$dev" \
+  leg torch_export "export-$dev" 120 "$PY" "$HERE/export_model.py" --out "$WORK/export-$dev" \
     --only pt2 --device "$dev" --obs-len 8 --pred-len 12 --modes 6 || continue
   export_s=$WALL
   cfg=$(config torch-export.yaml "$dev" "$WORK/export-$dev/example.pt2")
-  leg torch_export "$dev" 90 "$BIN/cuqds" run "$cfg" --out "$WORK/te-$dev" --retrain --quiet || continue
+  leg torch_export "$dev" 60 "$BIN/cuqds" run "$cfg" --out "$WORK/te-$dev" --retrain --quiet || continue
   against=()
   [ "$dev" = cuda ] && [ -f "$WORK/te-cpu/summary.json" ] && against=(--against "$WORK/te-cpu")
   # shellcheck disable=SC2086

@@ -43,8 +43,8 @@ fake_run() { # DIR DEVICE MIN_ADE_1 CR
 }
 judge() { python3 scripts/gpu/compare.py "$@" >"$T/judge.out" 2>&1; }
 fake_run "$T/cpu" cpu 2.00 0.90
-fake_run "$T/near" cuda 2.05 0.91
-fake_run "$T/far" cuda 2.30 0.91
+fake_run "$T/near" cuda:0 2.05 0.91
+fake_run "$T/far" cuda:0 2.30 0.91
 fake_run "$T/oncpu" cpu 2.00 0.90
 SPECS="min_ade_1:0.05:0 cr:0:0.02"
 # shellcheck disable=SC2086
