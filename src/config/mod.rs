@@ -25,6 +25,7 @@ pub use built::Built;
 pub use cell::{CellConfig, MetricsConfig, OutputConfig};
 pub use matrix::show;
 pub use tables::{plugin_name, preset, uq_quality_title, Pivot, TableSpec, PRESETS};
+pub use tables::{LeaderboardSpec, LEADERBOARD_METRICS};
 pub use train::{DeviceChoice, Optimizer, Schedule, TrainConfig};
 
 pub use crate::error::ConfigError;

@@ -25,8 +25,72 @@ pub struct Pivot {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum TableSpec {
-    Preset { preset: String },
+    Preset {
+        preset: String,
+    },
+    /// `{leaderboard: {...}}`: the leaderboard with options (`{preset: leaderboard}` is
+    /// the same with the defaults).
+    Leaderboard {
+        leaderboard: LeaderboardSpec,
+    },
     Pivot(Pivot),
+}
+
+/// The leaderboard over replicates (issue 24; evaluated by `report::leaderboard`): one
+/// row per combination of every axis but `over` (the seed), with mean ± std and n of
+/// each metric over the replicates, the paired difference to the `reference` row at the
+/// same other axes with its 95 % interval across replicates, and the best row per
+/// column (by [`crate::metrics::direction`]) within each block of rows that share every
+/// axis outside `compare`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LeaderboardSpec {
+    /// Empty: a title that says what the table holds.
+    pub title: String,
+    /// The LaTeX `\label`; empty: `tab:leaderboard`.
+    pub label: String,
+    /// The replicate axis the statistics run over.
+    pub over: String,
+    /// Metrics (columns); those no cell has are dropped.
+    pub metrics: Vec<String>,
+    /// The reference row: axis → value (a label, or a plugin name as in `where`).
+    pub reference: BTreeMap<String, String>,
+    /// The axes whose rows compete for "best"; rows that differ in any other axis
+    /// (model, dataset, …) are ranked separately.
+    pub compare: Vec<String>,
+    /// Decimal places of the Markdown and LaTeX numbers (the CSV has full precision).
+    pub digits: usize,
+    /// Keep cells whose axis value (or plugin name) is listed, as a pivot's `where`.
+    #[serde(rename = "where")]
+    pub filter: BTreeMap<String, Vec<String>>,
+}
+
+/// The leaderboard's default metrics: coverage, its gap, local coverage, interval
+/// score, NLL, accuracy and region size.
+pub const LEADERBOARD_METRICS: &[&str] = &[
+    names::CR,
+    names::COVERAGE_GAP,
+    names::LCE_100,
+    names::INTERVAL_SCORE,
+    names::NLL,
+    "min_ade_6",
+    "min_fde_6",
+    names::AREA_MEAN,
+];
+
+impl Default for LeaderboardSpec {
+    fn default() -> Self {
+        Self {
+            title: String::new(),
+            label: String::new(),
+            over: "seed".into(),
+            metrics: strs(LEADERBOARD_METRICS),
+            reference: [("estimator".to_string(), "constant".to_string())].into(),
+            compare: strs(&["estimator", "calibrator", "region"]),
+            digits: 4,
+            filter: BTreeMap::new(),
+        }
+    }
 }
 
 pub const PRESETS: &[&str] = &[
@@ -37,6 +101,7 @@ pub const PRESETS: &[&str] = &[
     "cp_vs_pcontrol",
     "uq_quality",
     "regions",
+    "leaderboard",
 ];
 
 fn accuracy_metrics() -> Vec<String> {
@@ -123,6 +188,14 @@ pub fn preset(name: &str) -> Option<Pivot> {
             metrics: strs(&["cr", "area_mean", "area_final", "horizon_gap", "lce_100"]),
             filter,
         },
+        // Evaluated by `report::leaderboard` from [`LeaderboardSpec::default`]; this
+        // form names its metrics for the config checks.
+        "leaderboard" => Pivot {
+            title: "Leaderboard".into(),
+            rows: strs(&["estimator", "calibrator"]),
+            metrics: strs(LEADERBOARD_METRICS),
+            ..Pivot::default()
+        },
         // Evaluated by [`uq_quality`] (its rows depend on the run, its skill column on
         // the cells' steps); this form names its metrics for the config checks.
         "uq_quality" => Pivot {
@@ -170,45 +243,95 @@ pub fn check_pivots(tables: &[TableSpec], cells: &[super::Cell], problems: &mut 
         v.dedup();
         v
     };
+    let c = Checker {
+        axes: &axes,
+        values: &values,
+    };
     for (i, t) in tables.iter().enumerate() {
-        let TableSpec::Pivot(p) = t else { continue };
-        for (key, list) in [("rows", &p.rows), ("cols", &p.cols)] {
-            for (k, axis) in list.iter().enumerate() {
-                if !axes.contains(&axis.as_str()) {
-                    problems.0.push(unknown_name(
-                        &format!("tables[{i}].{key}[{k}]"),
-                        "axis",
-                        axis,
-                        axes.iter().copied(),
-                    ));
+        match t {
+            TableSpec::Pivot(p) => {
+                for (key, list) in [("rows", &p.rows), ("cols", &p.cols)] {
+                    for (k, axis) in list.iter().enumerate() {
+                        c.axis(&format!("tables[{i}].{key}[{k}]"), axis, problems);
+                    }
                 }
+                c.filter(&format!("tables[{i}].where"), &p.filter, problems);
             }
+            TableSpec::Leaderboard { leaderboard: l } => {
+                check_leaderboard(&c, &format!("tables[{i}].leaderboard"), l, problems)
+            }
+            TableSpec::Preset { .. } => {}
         }
-        for (axis, wanted) in &p.filter {
-            if !axes.contains(&axis.as_str()) {
-                problems.0.push(unknown_name(
-                    &format!("tables[{i}].where.{axis}"),
-                    "axis",
-                    axis,
-                    axes.iter().copied(),
-                ));
-                continue;
-            }
-            let have = values(axis);
-            for w in wanted {
-                let hit = have.iter().any(|v| v == w || plugin_name(v) == w);
-                if !hit {
-                    problems.push(
-                        format!("tables[{i}].where.{axis}"),
-                        format!(
-                            "`{w}` matches no cell, so the table would be empty; values of `{axis}`: {}",
-                            have.join(", ")
-                        ),
-                    );
+    }
+}
+
+/// What a table request may name: the run's axes and their values.
+struct Checker<'a> {
+    axes: &'a [&'a str],
+    values: &'a dyn Fn(&str) -> Vec<&'a str>,
+}
+
+impl Checker<'_> {
+    /// Whether `axis` is one of the run's; a problem at `at` if not.
+    fn axis(&self, at: &str, axis: &str, problems: &mut Problems) -> bool {
+        let known = self.axes.contains(&axis);
+        if !known {
+            problems
+                .0
+                .push(unknown_name(at, "axis", axis, self.axes.iter().copied()));
+        }
+        known
+    }
+
+    /// `value` matches a cell's value of `axis` (its label or plugin name); a problem
+    /// listing the values if not.
+    fn value(&self, at: &str, axis: &str, value: &str, problems: &mut Problems) {
+        let have = (self.values)(axis);
+        if !have.iter().any(|v| *v == value || plugin_name(v) == value) {
+            problems.push(
+                at.to_string(),
+                format!(
+                    "`{value}` matches no cell, so the table would be empty; values of `{axis}`: {}",
+                    have.join(", ")
+                ),
+            );
+        }
+    }
+
+    fn filter(&self, at: &str, filter: &BTreeMap<String, Vec<String>>, problems: &mut Problems) {
+        for (axis, wanted) in filter {
+            let at = format!("{at}.{axis}");
+            if self.axis(&at, axis, problems) {
+                for w in wanted {
+                    self.value(&at, axis, w, problems);
                 }
             }
         }
     }
+}
+
+/// A leaderboard names metrics of the harness, and its reference and `where` name axes
+/// and values of the run (its `over` axis too, unless it is the default `seed`, which
+/// a run of one seed does not have as an axis).
+fn check_leaderboard(c: &Checker, at: &str, l: &LeaderboardSpec, problems: &mut Problems) {
+    for (k, m) in l.metrics.iter().enumerate() {
+        if crate::metrics::direction(m).is_none() {
+            problems.push(
+                format!("{at}.metrics[{k}]"),
+                format!("unknown metric `{m}`"),
+            );
+        }
+    }
+    if l.over != "seed" {
+        c.axis(&format!("{at}.over"), &l.over, problems);
+    }
+    for (axis, value) in &l.reference {
+        let at = format!("{at}.reference.{axis}");
+        if c.axis(&at, axis, problems) {
+            c.value(&at, axis, value, problems);
+        }
+    }
+    c.filter(&format!("{at}.where"), &l.filter, problems);
 }
 
 /// The plugin name of an axis label: `p_control(beta=0.1)` → `p_control`.

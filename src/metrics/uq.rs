@@ -259,7 +259,7 @@ pub fn block_length(n: usize) -> usize {
 
 /// SplitMix64 (Steele et al. 2014): tiny, and its stream is fixed by definition, so a
 /// seed gives the same tables with any version of any dependency.
-struct SplitMix64(u64);
+pub struct SplitMix64(pub u64);
 
 impl SplitMix64 {
     fn next(&mut self) -> u64 {
@@ -270,7 +270,7 @@ impl SplitMix64 {
         z ^ (z >> 31)
     }
     /// Uniform in 0..m (multiply-shift; its bias of at most m/2^64 is immaterial here).
-    fn below(&mut self, m: usize) -> usize {
+    pub fn below(&mut self, m: usize) -> usize {
         ((self.next() as u128 * m as u128) >> 64) as usize
     }
 }

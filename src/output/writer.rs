@@ -8,7 +8,10 @@
 //! <out>/summary.parquet             one row per cell: labels and every metric
 //! <out>/summary.json                SummaryEntry per cell (byte-identical per config)
 //! <out>/timings.json                Timings: calibrator ns/step per cell (varies)
-//! <out>/tables.md, tables.tex, tables/NN.csv   the tables printed at the end
+//! <out>/tables.md                  the tables printed at the end
+//! <out>/tables.tex, tables/*.csv    the per-cell tables (accuracy, calibration, uq,
+//!                                   regions, league), the leaderboard, the config's
+//!                                   tables (NN.csv): numbers at full precision
 //! ```
 //!
 //! Every file goes through [`super::write_atomic`] (temporary name, fsync, rename).
@@ -18,6 +21,7 @@ use crate::config::{Cell, Experiment};
 use crate::metrics::Metrics;
 use crate::pipeline::{CellResult, CellSink, StepColumns};
 use crate::report::cells as tables;
+use crate::report::Rendered;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -154,20 +158,21 @@ impl RunWriter {
         write_text(&path, &json_text(&path, t)?)
     }
 
-    /// `tables.md`, and for extra tables `tables/NN.csv` and `tables.tex`.
+    /// `tables.md`, and for each of `tables` (CSV stem, table) `tables/<stem>.csv` and
+    /// its part of `tables.tex`.
     pub fn write_tables(
         &self,
         md: &str,
-        extra: &[crate::report::Table],
+        tables: &[(String, crate::report::Rendered)],
     ) -> Result<(), OutputError> {
         let mut tex = String::new();
-        for (i, t) in extra.iter().enumerate() {
-            let csv = self.dir.join("tables").join(format!("{:02}.csv", i + 1));
+        for (stem, t) in tables {
+            let csv = self.dir.join("tables").join(format!("{stem}.csv"));
             write_text(&csv, &t.csv())?;
             tex.push_str(&t.latex());
             tex.push('\n');
         }
-        if !extra.is_empty() {
+        if !tables.is_empty() {
             write_text(&self.dir.join("tables.tex"), &tex)?;
         }
         write_text(&self.dir.join("tables.md"), md)
@@ -213,13 +218,28 @@ impl RunWriter {
         } else {
             Default::default()
         };
-        let extra = tables::extra_tables(exp, &tables::summary_rows(results), &skills);
+        let rows = tables::summary_rows(results);
+        let extra = tables::extra_tables(exp, &rows, &skills);
+        let board = tables::default_leaderboard(exp, &rows).map(Rendered::Leaderboard);
         let mut md = tables::render_tables(exp, results);
-        for t in &extra {
+        for t in board.iter().chain(&extra) {
             md.push('\n');
             md.push_str(&t.markdown());
         }
-        self.write_tables(&md, &extra)?;
+        // tables.tex and tables/*.csv: the per-cell tables by name, the default
+        // leaderboard, then the config's tables numbered as listed (01.csv, …).
+        let mut files: Vec<(String, Rendered)> = tables::sections(exp, results)
+            .into_iter()
+            .map(|s| (s.stem.to_string(), Rendered::Table(s.table)))
+            .collect();
+        files.extend(board.map(|b| ("leaderboard".to_string(), b)));
+        files.extend(
+            extra
+                .into_iter()
+                .enumerate()
+                .map(|(i, t)| (format!("{:02}", i + 1), t)),
+        );
+        self.write_tables(&md, &files)?;
         Ok(md)
     }
 }

@@ -1,12 +1,25 @@
 //! The per-cell tables of a run (SPEC §8): accuracy, uncertainty and calibration, the
 //! calibrator league table, the config's extra `tables:`, and the dry run's cell list.
-use super::{fmt_metric, markdown_table, pivot, uq_quality, Skills, SummaryRow, Table};
-use crate::config::{preset, Experiment, TableSpec, NAMED_BY};
+use super::leaderboard::{leaderboard, Leaderboard};
+use super::{csv_number, fmt_metric, markdown_table, pivot, uq_quality, Rendered, Skills};
+use super::{where_text, SummaryRow, Table};
+use crate::config::{preset, Experiment, LeaderboardSpec, TableSpec, NAMED_BY};
 use crate::metrics::{names, Metrics};
 use crate::pipeline::CellResult;
 
 /// One row per cell: its axis values, then the chosen metrics (missing columns dropped).
 pub fn markdown(axes: &[String], rows: &[(Vec<String>, &Metrics)], metrics: &[&str]) -> String {
+    let t = cell_table("", axes, rows, metrics);
+    markdown_table(&t.header, &t.rows)
+}
+
+/// [`markdown`]'s table with its numeric CSV form (full precision).
+fn cell_table(
+    title: &str,
+    axes: &[String],
+    rows: &[(Vec<String>, &Metrics)],
+    metrics: &[&str],
+) -> Table {
     let present: Vec<&str> = metrics
         .iter()
         .copied()
@@ -18,15 +31,25 @@ pub fn markdown(axes: &[String], rows: &[(Vec<String>, &Metrics)], metrics: &[&s
         axes.to_vec()
     };
     header.extend(present.iter().map(|s| s.to_string()));
-    let body: Vec<Vec<String>> = rows
+    let line = |labels: &[String], m: &Metrics, f: &dyn Fn(Option<f64>) -> String| {
+        let mut r = labels.to_vec();
+        r.extend(present.iter().map(|n| f(m.get(n))));
+        r
+    };
+    let body = rows
         .iter()
-        .map(|(labels, m)| {
-            let mut r = labels.clone();
-            r.extend(present.iter().map(|n| fmt_metric(m.get(n))));
-            r
-        })
+        .map(|(l, m)| line(l, m, &|v| fmt_metric(v)))
         .collect();
-    markdown_table(&header, &body)
+    let data = rows
+        .iter()
+        .map(|(l, m)| line(l, m, &|v| csv_number(v)))
+        .collect();
+    Table {
+        title: title.to_string(),
+        data: Some((header.clone(), data)),
+        header,
+        rows: body,
+    }
 }
 
 /// Results as summary rows for the pivots, named by their axes and plugins.
@@ -48,17 +71,57 @@ pub fn wants_uq_quality(exp: &Experiment) -> bool {
         .any(|t| matches!(t, TableSpec::Preset { preset } if preset == "uq_quality"))
 }
 
-/// The config's `tables:` (presets and pivots) that apply to this run; `skills` feeds
-/// the `uq_quality` preset.
-pub fn extra_tables(exp: &Experiment, rows: &[SummaryRow], skills: &Skills) -> Vec<Table> {
+/// 1 − alpha when every cell has the same alpha (the target of coverage metrics).
+pub fn target(exp: &Experiment) -> Option<f64> {
+    let alpha = exp.cells.first()?.config.alpha;
+    exp.cells
+        .iter()
+        .all(|c| c.config.alpha == alpha)
+        .then_some(1.0 - alpha)
+}
+
+/// The config's `tables:` (presets, leaderboards and pivots) that apply to this run;
+/// `skills` feeds the `uq_quality` preset. A pivot's `where` is named in its title.
+pub fn extra_tables(exp: &Experiment, rows: &[SummaryRow], skills: &Skills) -> Vec<Rendered> {
+    let board =
+        |spec: &LeaderboardSpec| leaderboard(spec, rows, target(exp)).map(Rendered::Leaderboard);
     exp.tables
         .iter()
         .filter_map(|t| match t {
-            TableSpec::Preset { preset: name } if name == "uq_quality" => uq_quality(rows, skills),
-            TableSpec::Preset { preset: name } => preset(name).and_then(|p| pivot(&p, rows)),
-            TableSpec::Pivot(p) => pivot(p, rows),
+            TableSpec::Preset { preset: name } if name == "uq_quality" => {
+                uq_quality(rows, skills).map(Rendered::Table)
+            }
+            TableSpec::Preset { preset: name } if name == "leaderboard" => {
+                board(&LeaderboardSpec::default())
+            }
+            TableSpec::Preset { preset: name } => preset(name)
+                .and_then(|p| pivot(&p, rows))
+                .map(Rendered::Table),
+            TableSpec::Leaderboard { leaderboard: spec } => board(spec),
+            TableSpec::Pivot(p) => pivot(p, rows).map(|mut t| {
+                t.title.push_str(&where_text(&p.filter));
+                Rendered::Table(t)
+            }),
         })
         .collect()
+}
+
+/// The leaderboard a run gets without asking (issue 24): when it has more than one
+/// seed and its `tables:` hold no leaderboard.
+pub fn default_leaderboard(exp: &Experiment, rows: &[SummaryRow]) -> Option<Leaderboard> {
+    let asked = exp.tables.iter().any(|t| match t {
+        TableSpec::Preset { preset } => preset == "leaderboard",
+        TableSpec::Leaderboard { .. } => true,
+        TableSpec::Pivot(_) => false,
+    });
+    let spec = LeaderboardSpec::default();
+    let mut seeds: Vec<&str> = rows.iter().filter_map(|r| r.axis(&spec.over)).collect();
+    seeds.sort();
+    seeds.dedup();
+    if asked || seeds.len() < 2 {
+        return None;
+    }
+    leaderboard(&spec, rows, target(exp))
 }
 
 /// Row labels of a result: its axis values, or for a single-cell run its model,
@@ -105,9 +168,17 @@ fn data_facts(results: &[CellResult]) -> String {
     out
 }
 
-/// The run's tables in Markdown.
-pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
-    let mut out = format!("# {}\n\n{}", exp.name, data_facts(results));
+/// One per-cell table of a run: its CSV stem, the Markdown heading's note, the table.
+pub struct Section {
+    pub stem: &'static str,
+    pub note: String,
+    pub table: Table,
+}
+
+/// The per-cell tables of a run (SPEC §8), in the order of `tables.md`: accuracy,
+/// calibration, uncertainty quality and regions (where the run has them), and the
+/// calibrator league table (when any cell was calibrated).
+pub fn sections(exp: &Experiment, results: &[CellResult]) -> Vec<Section> {
     let rows: Vec<(Vec<String>, &Metrics)> =
         results.iter().map(|r| (labels(r), &r.metrics)).collect();
     let ks = results
@@ -119,34 +190,60 @@ pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
         .flat_map(|&k| [names::min_ade(k), names::min_fde(k), names::miss_rate(k)])
         .collect();
     let acc_refs: Vec<&str> = accuracy.iter().map(String::as_str).collect();
-    out.push_str("## Accuracy (test stream)\n\n");
-    out.push_str(&markdown(&exp.axes, &rows, &acc_refs));
-    out.push_str("\n\n## Uncertainty and calibration (test stream)\n\n");
-    out.push_str(&markdown(&exp.axes, &rows, names::CALIBRATION_TABLE));
-    if results
-        .iter()
-        .any(|r| r.metrics.0.iter().any(|(n, _)| n == names::INTERVAL_SCORE))
-    {
-        out.push_str(
-            "\n\n## Uncertainty quality (test stream)\n\nsigma_rank_corr: Spearman(sigma, \
-             top-mode ADE); ssc_gap_*: worst |coverage − (1 − alpha)| over the sigma / \
-             last-speed quintiles; interval_score: mean 2q·sigma + (2/alpha)·sigma·max(0, s − q).\n\n",
-        );
-        out.push_str(&markdown(&exp.axes, &rows, names::UQ_TABLE));
+    let has = |m: &str| {
+        results
+            .iter()
+            .any(|r| r.metrics.0.iter().any(|(n, _)| n == m))
+    };
+    let section = |stem, title: &str, note: &str, metrics: &[&str]| Section {
+        stem,
+        note: note.to_string(),
+        table: cell_table(title, &exp.axes, &rows, metrics),
+    };
+    let mut out = vec![
+        section("accuracy", "Accuracy (test stream)", "", &acc_refs),
+        section(
+            "calibration",
+            "Uncertainty and calibration (test stream)",
+            "",
+            names::CALIBRATION_TABLE,
+        ),
+    ];
+    if has(names::INTERVAL_SCORE) {
+        out.push(section(
+            "uq",
+            "Uncertainty quality (test stream)",
+            "sigma_rank_corr: Spearman(sigma, top-mode ADE); ssc_gap_*: worst |coverage − \
+             (1 − alpha)| over the sigma / last-speed quintiles; interval_score: mean \
+             2q·sigma + (2/alpha)·sigma·max(0, s − q).\n\n",
+            names::UQ_TABLE,
+        ));
     }
-    if results
-        .iter()
-        .any(|r| r.metrics.0.iter().any(|(n, _)| n == names::AREA_MEAN))
-    {
-        out.push_str(
-            "\n\n## Regions (test stream)\n\narea_*: m² of the region at q, mean over future \
-             steps (area_final: the last step), over the steps with a finite q; horizon_gap: \
-             worst |coverage of future step j − (1 − alpha)|; retention_auc: area under the \
-             top-mode ADE retention curve by sigma (_norm: 1 oracle, 0 random).\n\n",
-        );
-        out.push_str(&markdown(&exp.axes, &rows, names::REGION_TABLE));
+    if has(names::AREA_MEAN) {
+        out.push(section(
+            "regions",
+            "Regions (test stream)",
+            "area_*: m² of the region at q, mean over future steps (area_final: the last \
+             step), over the steps with a finite q; horizon_gap: worst |coverage of future \
+             step j − (1 − alpha)|; retention_auc: area under the top-mode ADE retention \
+             curve by sigma (_norm: 1 oracle, 0 random).\n\n",
+            names::REGION_TABLE,
+        ));
     }
-    out.push_str(&league_table(exp, results));
+    out.extend(league_table(exp, results));
+    out
+}
+
+/// The run's tables in Markdown: the data facts and the per-cell [`sections`].
+pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
+    let mut out = format!("# {}\n\n{}", exp.name, data_facts(results));
+    for (i, s) in sections(exp, results).iter().enumerate() {
+        if i > 0 {
+            out.push_str("\n\n");
+        }
+        out.push_str(&format!("## {}\n\n{}", s.table.title, s.note));
+        out.push_str(&markdown_table(&s.table.header, &s.table.rows));
+    }
     out.push('\n');
     out
 }
@@ -154,10 +251,10 @@ pub fn render_tables(exp: &Experiment, results: &[CellResult]) -> String {
 /// The calibrator league table (SPEC §8): one row per cell (its axis values, so one
 /// row per calibrator in a calibrator matrix) with the coverage, local-coverage,
 /// recovery, width and speed columns. ns/step is wall time and varies run to run;
-/// it is shown here but kept out of `summary.json`. Empty when no cell was calibrated.
-pub fn league_table(exp: &Experiment, results: &[CellResult]) -> String {
+/// it is shown here but kept out of `summary.json`. `None` when no cell was calibrated.
+pub fn league_table(exp: &Experiment, results: &[CellResult]) -> Option<Section> {
     if !results.iter().any(|r| r.metrics.get(names::CR).is_some()) {
-        return String::new();
+        return None;
     }
     let with_time: Vec<Metrics> = results
         .iter()
@@ -168,16 +265,23 @@ pub fn league_table(exp: &Experiment, results: &[CellResult]) -> String {
         })
         .collect();
     let rows: Vec<(Vec<String>, &Metrics)> = results.iter().map(labels).zip(&with_time).collect();
-    let mut out = String::from("\n\n## Calibrator league table (test stream)\n\n");
-    out.push_str(&format!(
+    let note = format!(
         "LCE_w: worst |coverage of w consecutive steps − (1 − alpha)|; recovery: mean steps, \
          after the first {w}-step window past each known change point, until the trailing \
          {w}-step miss rate is ≤ alpha + {tol} (– without change points).\n\n",
         w = crate::metrics::RECOVERY_WINDOW,
         tol = crate::metrics::RECOVERY_TOLERANCE
-    ));
-    out.push_str(&markdown(&exp.axes, &rows, names::LEAGUE_TABLE));
-    out
+    );
+    Some(Section {
+        stem: "league",
+        note,
+        table: cell_table(
+            "Calibrator league table (test stream)",
+            &exp.axes,
+            &rows,
+            names::LEAGUE_TABLE,
+        ),
+    })
 }
 
 /// `cuqds run --dry-run`: the cells of an experiment, one row each, with the training

@@ -13,6 +13,8 @@ use crate::metrics::{names, Metrics};
 use std::collections::BTreeMap;
 
 pub mod cells;
+pub mod leaderboard;
+pub mod stats;
 
 /// One cell of a run's summary.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,6 +41,58 @@ pub struct Table {
     pub title: String,
     pub header: Vec<String>,
     pub rows: Vec<Vec<String>>,
+    /// The CSV form, numbers at full precision (header, lines); `None`: the text cells.
+    pub data: Option<(Vec<String>, Vec<Vec<String>>)>,
+}
+
+/// A table of `tables.md`, `tables.tex` and `tables/*.csv`: a pivot or per-cell table,
+/// or a leaderboard.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rendered {
+    Table(Table),
+    Leaderboard(leaderboard::Leaderboard),
+}
+
+impl Rendered {
+    pub fn markdown(&self) -> String {
+        match self {
+            Rendered::Table(t) => t.markdown(),
+            Rendered::Leaderboard(l) => l.markdown(),
+        }
+    }
+    pub fn csv(&self) -> String {
+        match self {
+            Rendered::Table(t) => t.csv(),
+            Rendered::Leaderboard(l) => l.csv(),
+        }
+    }
+    pub fn latex(&self) -> String {
+        match self {
+            Rendered::Table(t) => t.latex(),
+            Rendered::Leaderboard(l) => l.latex(),
+        }
+    }
+}
+
+/// Whether a row passes a `where` filter: each filtered axis it has holds one of the
+/// listed values (a label, or its plugin name).
+pub(crate) fn passes(filter: &BTreeMap<String, Vec<String>>, r: &SummaryRow) -> bool {
+    filter.iter().all(|(axis, allowed)| match r.axis(axis) {
+        None => true,
+        Some(v) => allowed.iter().any(|a| a == v || a == plugin_name(v)),
+    })
+}
+
+/// ` (where calibrator: p_control, split_cp; …)` for a title; empty without a filter.
+pub(crate) fn where_text(filter: &BTreeMap<String, Vec<String>>) -> String {
+    if filter.is_empty() {
+        return String::new();
+    }
+    let parts: Vec<String> = filter
+        .iter()
+        .map(|(a, v)| format!("{a}: {}", v.join(", ")))
+        .collect();
+    format!(" (where {})", parts.join("; "))
 }
 
 /// Mean and sample standard deviation; no deviation for one value or for identical
@@ -113,15 +167,7 @@ fn pivot_with(p: &Pivot, rows: &[SummaryRow], text: &EntryText) -> Option<Table>
     let has_axis = |a: &str| rows.iter().any(|r| r.axis(a).is_some());
     let row_axes: Vec<&String> = p.rows.iter().filter(|a| has_axis(a)).collect();
     let col_axes: Vec<&String> = p.cols.iter().filter(|a| has_axis(a)).collect();
-    let kept: Vec<&SummaryRow> = rows
-        .iter()
-        .filter(|r| {
-            p.filter.iter().all(|(axis, allowed)| match r.axis(axis) {
-                None => true,
-                Some(v) => allowed.iter().any(|a| a == v || a == plugin_name(v)),
-            })
-        })
-        .collect();
+    let kept: Vec<&SummaryRow> = rows.iter().filter(|r| passes(&p.filter, r)).collect();
     let metrics: Vec<&String> = p
         .metrics
         .iter()
@@ -150,6 +196,12 @@ fn pivot_with(p: &Pivot, rows: &[SummaryRow], text: &EntryText) -> Option<Table>
         }
     }
     let header = header(&row_axes, &metrics, &col_keys);
+    let cells_of = |rk: &Vec<String>, ck: &Vec<String>| -> Vec<&SummaryRow> {
+        kept.iter()
+            .copied()
+            .filter(|r| key(r, &row_axes) == *rk && key(r, &col_axes) == *ck)
+            .collect()
+    };
     let mut out = Vec::new();
     for rk in &row_keys {
         let mut line = if rk.is_empty() {
@@ -159,11 +211,7 @@ fn pivot_with(p: &Pivot, rows: &[SummaryRow], text: &EntryText) -> Option<Table>
         };
         for m in &metrics {
             for ck in &col_keys {
-                let cells: Vec<&SummaryRow> = kept
-                    .iter()
-                    .copied()
-                    .filter(|r| key(r, &row_axes) == *rk && key(r, &col_axes) == *ck)
-                    .collect();
+                let cells = cells_of(rk, ck);
                 line.push(text(m, &cells).unwrap_or_else(|| mean_text(m, &cells)));
             }
         }
@@ -175,11 +223,44 @@ fn pivot_with(p: &Pivot, rows: &[SummaryRow], text: &EntryText) -> Option<Table>
     } else {
         p.title.clone()
     };
+    let axes: Vec<&String> = row_axes.iter().chain(&col_axes).copied().collect();
+    let mut data = Vec::new();
+    for (rk, ck) in row_keys
+        .iter()
+        .flat_map(|r| col_keys.iter().map(move |c| (r, c)))
+    {
+        let cells = cells_of(rk, ck);
+        for m in &metrics {
+            let vals: Vec<f64> = cells.iter().filter_map(|r| r.metrics.get(m)).collect();
+            let ms = stats::mean_std(&vals);
+            let mut line: Vec<String> = rk.iter().chain(ck).cloned().collect();
+            line.extend([
+                m.to_string(),
+                vals.len().to_string(),
+                csv_number(ms.map(|x| x.0)),
+                csv_number(ms.and_then(|x| x.1)),
+            ]);
+            data.push(line);
+        }
+    }
+    let mut data_header: Vec<String> = axes.iter().map(|a| a.to_string()).collect();
+    data_header.extend(["metric", "n", "mean", "std"].map(String::from));
     Some(Table {
         title,
         header,
         rows: out,
+        data: Some((data_header, data)),
     })
+}
+
+/// A CSV number at full precision (the shortest text that reads back exactly), `inf`
+/// / `-inf`; empty for none.
+pub fn csv_number(v: Option<f64>) -> String {
+    match v {
+        None => String::new(),
+        Some(x) if x.is_infinite() => if x > 0.0 { "inf" } else { "-inf" }.into(),
+        Some(x) => format!("{x}"),
+    }
 }
 
 /// A cell's interval-score skill in the `uq_quality` table.
@@ -281,54 +362,117 @@ impl Table {
         )
     }
 
+    /// The numeric form where the table has one ([`Table::data`]), else the text cells.
     pub fn csv(&self) -> String {
-        let esc = |s: &str| {
-            if s.contains([',', '"', '\n']) {
-                format!("\"{}\"", s.replace('"', "\"\""))
-            } else {
-                s.to_string()
-            }
+        let (header, rows) = match &self.data {
+            Some((h, r)) => (h, r),
+            None => (&self.header, &self.rows),
         };
-        let mut out = String::new();
-        for r in std::iter::once(&self.header).chain(&self.rows) {
-            out.push_str(&r.iter().map(|c| esc(c)).collect::<Vec<_>>().join(","));
-            out.push('\n');
-        }
-        out
+        std::iter::once(header)
+            .chain(rows)
+            .map(|r| csv_line(r))
+            .collect()
     }
 
-    /// A LaTeX `booktabs` table.
+    /// A LaTeX `table` with `booktabs` rules, `\caption` (the title) and `\label`
+    /// (`tab:` and the title's words).
     pub fn latex(&self) -> String {
-        let esc = |s: &str| {
-            s.replace('\\', "\\textbackslash{}")
-                .replace('_', "\\_")
-                .replace('%', "\\%")
-                .replace('&', "\\&")
-                .replace('#', "\\#")
-                .replace('±', "$\\pm$")
-                .replace('–', "--")
-        };
-        let mut out = format!(
-            "% {}\n\\begin{{tabular}}{{l{}}}\n\\toprule\n",
-            self.title,
-            "r".repeat(self.header.len().saturating_sub(1))
-        );
-        out.push_str(
-            &self
-                .header
-                .iter()
-                .map(|h| esc(h))
-                .collect::<Vec<_>>()
-                .join(" & "),
-        );
-        out.push_str(" \\\\\n\\midrule\n");
-        for r in &self.rows {
-            out.push_str(&r.iter().map(|c| esc(c)).collect::<Vec<_>>().join(" & "));
-            out.push_str(" \\\\\n");
-        }
-        out.push_str("\\bottomrule\n\\end{tabular}\n");
-        out
+        let header: Vec<String> = self.header.iter().map(|h| tex(h)).collect();
+        let rows: Vec<Vec<String>> = self
+            .rows
+            .iter()
+            .map(|r| r.iter().map(|c| tex(c)).collect())
+            .collect();
+        tex_table(&tex(&self.title), &label_of(&self.title), &header, &rows, 1)
     }
+}
+
+/// One CSV line (RFC 4180 quoting where needed), with its newline.
+pub fn csv_line(fields: &[String]) -> String {
+    let esc = |s: &str| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s.to_string()
+        }
+    };
+    let mut out = fields.iter().map(|c| esc(c)).collect::<Vec<_>>().join(",");
+    out.push('\n');
+    out
+}
+
+/// Text for LaTeX: special characters escaped, the symbols of the tables as math.
+pub fn tex(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '\\' => out.push_str("\\textbackslash{}"),
+            '_' | '%' | '&' | '#' | '$' | '{' | '}' => {
+                out.push('\\');
+                out.push(c);
+            }
+            '~' => out.push_str("\\textasciitilde{}"),
+            '^' => out.push_str("\\textasciicircum{}"),
+            '±' => out.push_str("$\\pm$"),
+            '–' => out.push_str("--"),
+            '—' => out.push_str("---"),
+            '−' => out.push_str("$-$"),
+            '×' => out.push_str("$\\times$"),
+            '·' => out.push_str("$\\cdot$"),
+            'Δ' => out.push_str("$\\Delta$"),
+            '≤' => out.push_str("$\\leq$"),
+            '≥' => out.push_str("$\\geq$"),
+            '²' => out.push_str("$^2$"),
+            '∈' => out.push_str("$\\in$"),
+            '⌈' => out.push_str("$\\lceil$"),
+            '⌉' => out.push_str("$\\rceil$"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// `tab:` and the lower-case words of a title joined by `-` (at most 40 characters).
+pub fn label_of(title: &str) -> String {
+    let mut slug = String::new();
+    for w in title
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .filter(|w| !w.is_empty())
+    {
+        if slug.len() + w.len() + 1 > 40 {
+            break;
+        }
+        if !slug.is_empty() {
+            slug.push('-');
+        }
+        slug.push_str(&w.to_ascii_lowercase());
+    }
+    format!("tab:{slug}")
+}
+
+/// A LaTeX `table` environment: `caption` and cells are LaTeX already; the first
+/// `left` columns are left-aligned, the others right-aligned.
+pub fn tex_table(
+    caption: &str,
+    label: &str,
+    header: &[String],
+    rows: &[Vec<String>],
+    left: usize,
+) -> String {
+    let left = left.clamp(1, header.len().max(1));
+    let mut out = format!(
+        "\\begin{{table}}[t]\n\\centering\n\\caption{{{caption}}}\n\\label{{{label}}}\n\\begin{{tabular}}{{{}{}}}\n\\toprule\n",
+        "l".repeat(left),
+        "r".repeat(header.len().saturating_sub(left))
+    );
+    out.push_str(&header.join(" & "));
+    out.push_str(" \\\\\n\\midrule\n");
+    for r in rows {
+        out.push_str(&r.join(" & "));
+        out.push_str(" \\\\\n");
+    }
+    out.push_str("\\bottomrule\n\\end{tabular}\n\\end{table}\n");
+    out
 }
 
 #[cfg(test)]
@@ -385,7 +529,18 @@ mod tests {
         assert_eq!(t2.rows[1][1], "gpr(variant=paper)");
         assert_eq!(t2.rows[1][2], "0.3000");
         assert!(t.latex().contains("\\toprule") && t.latex().contains("$\\pm$"));
-        assert_eq!(t.csv().lines().count(), 2);
+        // The CSV is long and numeric: one line per row × column key × metric.
+        let csv = t.csv();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines[0], "model,estimator,calibrator,metric,n,mean,std");
+        let f: Vec<&str> = lines[1].split(',').collect();
+        assert_eq!(f[..5], ["mlp", "gpr", "split_cp", "cr", "2"]);
+        assert_eq!(f[5].parse::<f64>().unwrap(), 0.7);
+        assert!((f[6].parse::<f64>().unwrap() - 0.02f64.sqrt()).abs() < 1e-15);
+        assert_eq!(lines[2], "mlp,gpr,p_control(beta=0.1),cr,2,0.9,0");
+        assert!(
+            t.latex().contains("\\caption{Table 5") && t.latex().contains("\\label{tab:table-5")
+        );
         // Table 4 needs a `direct` estimator: absent here, so nothing is produced.
         assert!(pivot(&preset("gpr_vs_direct").unwrap(), &rows).is_none());
     }
