@@ -50,6 +50,9 @@ pub mod names {
     pub const SSC_GAP_SPEED: &str = "ssc_gap_speed";
     /// Mean Winkler interval score in score units × sigma.
     pub const INTERVAL_SCORE: &str = "interval_score";
+    /// The interval score over the steps with a finite threshold only (`cuqds
+    /// calibrate`, beside an `interval_score` that one infinite q makes infinite).
+    pub const INTERVAL_SCORE_FINITE: &str = "interval_score_finite";
     /// 1 − IS / IS(constant estimator): a column of the `uq_quality` table only (it
     /// compares two cells, so it is no metric of one cell's `summary.json` entry).
     pub const INTERVAL_SCORE_SKILL: &str = "interval_score_skill";
@@ -114,6 +117,7 @@ pub mod names {
         HALF_WIDTH_MEAN,
         AREA_MEAN,
         INTERVAL_SCORE,
+        INTERVAL_SCORE_FINITE,
         NS_PER_STEP,
     ];
     /// The region table of a run: size, per-horizon coverage, retention (SPEC §7).
@@ -175,6 +179,7 @@ pub fn direction(metric: &str) -> Option<Direction> {
         SSC_GAP_SIGMA,
         SSC_GAP_SPEED,
         INTERVAL_SCORE,
+        INTERVAL_SCORE_FINITE,
         AREA_MEAN,
         AREA_MEDIAN,
         AREA_FINAL,

@@ -249,6 +249,23 @@ fn end_to_end_run_writes_consistent_outputs() {
             "cr {cr} vs covered column"
         );
     }
+    // One seed: no leaderboard; tables.tex and tables/*.csv hold the per-cell tables,
+    // the CSV with numbers (issue 24).
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(!md.contains("Leaderboard"), "{md}");
+    let tex = std::fs::read_to_string(out.join("tables.tex")).unwrap();
+    assert!(tex.contains("\\caption{Calibrator league table") && tex.contains("\\label{tab:"));
+    let csv = std::fs::read_to_string(out.join("tables/calibration.csv")).unwrap();
+    let cr: f64 = csv
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(cr, cells[0]["metrics"]["cr"].as_f64().unwrap(), "{csv}");
     // `cuqds plot` redraws from the files alone.
     std::fs::remove_dir_all(out.join("plots")).unwrap();
     let o = cuqds(&["plot", out.to_str().unwrap()]);
@@ -637,5 +654,152 @@ fn launcher_links_no_libtorch_and_hands_model_verbs_to_the_engine() {
     assert!(
         out.status.success() && text.contains("sum(0..=10) = 55"),
         "{text}"
+    );
+}
+
+/// The leaderboard of a 3-seed toy run against a hand computation from its
+/// `summary.json` (issue 24): mean, std, the paired difference to `constant` and its
+/// 95 % t-interval (t quantile for df = 2: 4.302652729911275).
+#[test]
+fn leaderboard_of_three_seeds_matches_a_hand_computation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("seeds.yaml");
+    let three = TINY.replace("seed: 3\n", "").replace(
+        "estimator: {name: constant}\nmatrix:\n",
+        "matrix:\n  seed: [1, 2, 3]\n  estimator: [constant, oracle]\n",
+    );
+    std::fs::write(&cfg, three).unwrap();
+    let out = tmp.path().join("out");
+    let o = cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    // interval_score of (estimator, seed) at calibrator split_cp.
+    let is = |est: &str, seed: &str| -> f64 {
+        let c = summary
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| {
+                c["axes"]["estimator"] == est
+                    && c["axes"]["seed"] == seed
+                    && c["axes"]["calibrator"] == "split_cp"
+            })
+            .unwrap();
+        c["metrics"]["interval_score"].as_f64().unwrap()
+    };
+    let seeds = ["1", "2", "3"];
+    let x: Vec<f64> = seeds.iter().map(|s| is("oracle", s)).collect();
+    let d: Vec<f64> = seeds
+        .iter()
+        .map(|s| is("oracle", s) - is("constant", s))
+        .collect();
+    let mean = |v: &[f64]| (v[0] + v[1] + v[2]) / 3.0;
+    let sd = |v: &[f64]| {
+        let m = mean(v);
+        (((v[0] - m).powi(2) + (v[1] - m).powi(2) + (v[2] - m).powi(2)) / 2.0).sqrt()
+    };
+    let h = 4.302652729911275 * sd(&d) / 3f64.sqrt();
+    let csv = std::fs::read_to_string(out.join("tables/leaderboard.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let line: Vec<&str> = lines
+        .map(|l| l.split(',').collect::<Vec<&str>>())
+        .find(|f| {
+            f[col("estimator")] == "oracle"
+                && f[col("calibrator")] == "split_cp"
+                && f[col("metric")] == "interval_score"
+        })
+        .unwrap_or_else(|| panic!("{csv}"));
+    let num = |name: &str| line[col(name)].parse::<f64>().unwrap();
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + b.abs());
+    assert_eq!(line[col("n")], "3");
+    assert!(
+        close(num("mean"), mean(&x)) && close(num("std"), sd(&x)),
+        "{line:?}"
+    );
+    assert!(close(num("diff_mean"), mean(&d)), "{line:?}");
+    assert!(
+        close(num("ci_lo"), mean(&d) - h) && close(num("ci_hi"), mean(&d) + h),
+        "{line:?}"
+    );
+    let excludes = mean(&d) - h > 0.0 || mean(&d) + h < 0.0;
+    assert_eq!(line[col("excludes_zero")], excludes.to_string());
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains("## Leaderboard — mean ± std over seed"), "{md}");
+    let tex = std::fs::read_to_string(out.join("tables.tex")).unwrap();
+    assert!(
+        tex.contains("\\label{tab:leaderboard}") && tex.contains("\\textbf{"),
+        "{tex}"
+    );
+}
+
+/// `cuqds calibrate` writes a run directory that `tables`, `plot` and `check` accept
+/// (issue 24); another invocation into it is refused, the same one rewrites it.
+#[test]
+fn calibrate_output_passes_tables_plot_and_check() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scores = tmp.path().join("scores.csv");
+    let mut text = String::from("score,sigma\n");
+    for i in 0..600u64 {
+        let drift = 1.0 + i as f64 / 300.0;
+        text.push_str(&format!(
+            "{},{}\n",
+            (i * 37 % 101) as f64 / 50.0 * drift,
+            1.0 + (i % 7) as f64 / 10.0
+        ));
+    }
+    std::fs::write(&scores, text).unwrap();
+    let out = tmp.path().join("cal");
+    let (s, o) = (scores.to_str().unwrap(), out.to_str().unwrap());
+    let cal = |extra: &[&str]| {
+        let mut args = vec!["calibrate", s, "--out", o, "--val", "100", "-c", "split_cp"];
+        args.extend(extra);
+        cuqds(&args)
+    };
+    let ok = |r: std::process::Output| {
+        assert!(
+            r.status.success(),
+            "{}{}",
+            String::from_utf8_lossy(&r.stdout),
+            String::from_utf8_lossy(&r.stderr)
+        );
+        String::from_utf8_lossy(&r.stdout).into_owned()
+    };
+    let md = ok(cal(&["-c", "p_control"]));
+    assert!(md.contains("interval_score_finite"), "{md}");
+    for f in [
+        "config.yaml",
+        "summary.parquet",
+        "cells/00-split_cp/result.json",
+        "tables/league.csv",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let parquet = std::fs::read(out.join("summary.parquet")).unwrap();
+    ok(cuqds(&["tables", o]));
+    assert!(std::fs::read(out.join("summary.parquet")).unwrap() == parquet);
+    ok(cuqds(&["plot", o]));
+    let svg = std::fs::read_to_string(out.join("plots/group-01.svg")).unwrap();
+    assert!(svg.contains("rolling coverage") && svg.contains("p_control"));
+    let base = tmp.path().join("base.yaml");
+    let b = base.to_str().unwrap();
+    ok(cuqds(&["check", o, "--baseline", b, "--update"]));
+    assert!(ok(cuqds(&["check", o, "--baseline", b])).contains("no regressions"));
+    // The same invocation rewrites its own output; another one is refused (exit 2).
+    ok(cal(&["-c", "p_control"]));
+    let r = cal(&[]);
+    assert_eq!(r.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        e.contains("another invocation") && e.contains("never deletes"),
+        "{e}"
     );
 }

@@ -200,15 +200,19 @@ pub fn sections(exp: &Experiment, results: &[CellResult]) -> Vec<Section> {
         note: note.to_string(),
         table: cell_table(title, &exp.axes, &rows, metrics),
     };
-    let mut out = vec![
-        section("accuracy", "Accuracy (test stream)", "", &acc_refs),
-        section(
-            "calibration",
-            "Uncertainty and calibration (test stream)",
-            "",
-            names::CALIBRATION_TABLE,
-        ),
-    ];
+    // No accuracy without a model (`cuqds calibrate`'s score streams).
+    let mut out: Vec<Section> = acc_refs
+        .iter()
+        .any(|m| has(m))
+        .then(|| section("accuracy", "Accuracy (test stream)", "", &acc_refs))
+        .into_iter()
+        .collect();
+    out.push(section(
+        "calibration",
+        "Uncertainty and calibration (test stream)",
+        "",
+        names::CALIBRATION_TABLE,
+    ));
     if has(names::INTERVAL_SCORE) {
         out.push(section(
             "uq",

@@ -10,19 +10,29 @@
 //!   `--val-fraction F`) are the validation stream and the rest the test stream.
 //!
 //! Each calibrator runs over the validation stream, then `start_test`, then the test
-//! stream (reading q_{t-1} before observing s_t), exactly as in the pipeline. Output
-//! directory: `cells/<i>-<name>/steps.parquet` (step, score, sigma, q, covered,
-//! half_width), `summary.parquet` / `summary.json` (one row per calibrator, every
-//! coverage and width metric and the interval score — with sigma = 1 when the file has
-//! no sigma, as for the half-widths, so it is then in score units), `timings.json`
-//! (ns/step) and `tables.md` (the league table).
+//! stream (reading q_{t-1} before observing s_t), exactly as in the pipeline.
+//!
+//! The output is a run directory like `cuqds run`'s, so that `cuqds plot`, `tables` and
+//! `check` read it: `config.yaml` (one cell per calibrator, axis `calibrator`; each
+//! cell's config records the invocation: input file, split, alpha, seed, calibrator),
+//! `cells/<i>-<name>/steps.parquet` (step, score, sigma, q, covered, half_width) and
+//! `result.json`, `summary.parquet` / `summary.json` (a `cell` column, the calibrator,
+//! every coverage and width metric, the interval score — with sigma = 1 when the file
+//! has no sigma, as for the half-widths, so it is then in score units — and
+//! `interval_score_finite`, the interval score over the steps with a finite threshold,
+//! beside an `interval_score` that one infinite q makes infinite), `timings.json`
+//! (ns/step), `tables.md` / `tables.tex` / `tables/*.csv`.
+//!
+//! `--out` must be empty or hold the output of the same invocation (equal
+//! `config.yaml`; then every file is rewritten and nothing stale remains). Any other
+//! content is refused with exit code 2, naming what differs: calibrate never deletes.
+use crate::config::{Cell, CellConfig, Experiment};
 use crate::error::{Error, Result};
 use crate::metrics::{self, names, Metrics};
-use crate::output::records::{self, SummaryEntry};
 use crate::output::tabular::Table;
-use crate::output::{writer::Summary, Column, RunWriter};
+use crate::output::{Column, RunWriter};
 use crate::pipeline::calibrate::calibrate as run_calibrator;
-use crate::report::cells as tables;
+use crate::pipeline::CellResult;
 use cuqds_contract::{is_miss, BuildCtx, PluginError, PluginSpec, Problems};
 use cuqds_plugins::CALIBRATORS;
 use std::path::{Path, PathBuf};
@@ -245,6 +255,10 @@ pub fn run_calibrators(
             names::INTERVAL_SCORE,
             metrics::uq::interval_score(alpha, &s.test, &q, sigma),
         );
+        m.push(
+            names::INTERVAL_SCORE_FINITE,
+            finite_interval_score(alpha, &s.test, &q, sigma),
+        );
         out.push(CalibratorResult {
             dir_name: format!("{:02}-{}", i, spec.name),
             label: spec_label(spec),
@@ -254,6 +268,22 @@ pub fn run_calibrators(
         });
     }
     Ok(out)
+}
+
+/// The mean interval score over the steps whose threshold is finite (`None` when none
+/// is): the companion of an `interval_score` that one infinite q makes infinite. A
+/// finite q with an infinite score still gives an infinite step (a real miss).
+fn finite_interval_score(
+    alpha: f64,
+    scores: &[f64],
+    q: &[f64],
+    sigma: impl Fn(usize) -> f64,
+) -> Option<f64> {
+    let steps: Vec<f64> = (0..scores.len())
+        .filter(|&t| q[t].is_finite())
+        .map(|t| metrics::uq::interval_score_step(alpha, q[t], sigma(t), scores[t]))
+        .collect();
+    (!steps.is_empty()).then(|| steps.iter().sum::<f64>() / steps.len() as f64)
 }
 
 fn spec_label(spec: &PluginSpec) -> String {
@@ -290,14 +320,139 @@ pub fn calibrate(o: &Options) -> Result<String> {
             .collect::<Result<_, _>>()?
     };
     let results = run_calibrators(&specs, &streams, o.alpha, o.seed, &o.change_points)?;
+    let exp = experiment(o, &streams, &specs, &results);
     // A run directory like `cuqds run`'s: one writer at a time.
     let _lock = crate::output::RunLock::acquire(&o.out)?;
-    write_outputs(o, &streams, &results)
+    refuse_other_output(&o.out, &exp)?;
+    write_outputs(o, &exp, &streams, &results)
 }
 
-fn write_outputs(o: &Options, s: &Streams, results: &[CalibratorResult]) -> Result<String> {
+/// The run directory's manifest: one cell per calibrator (axis `calibrator`), whose
+/// config records the invocation — the input file, the split, alpha, the seed and the
+/// calibrator — so that `plot`, `tables` and `check` read it as a run, and a rerun can
+/// tell its own output from another's.
+fn experiment(
+    o: &Options,
+    s: &Streams,
+    specs: &[PluginSpec],
+    r: &[CalibratorResult],
+) -> Experiment {
+    let split = match o.val {
+        None => "the split column".to_string(),
+        Some(ValSplit::Rows(n)) => format!("the first {n} rows"),
+        Some(ValSplit::Fraction(f)) => format!("the first fraction {f} of the rows"),
+    };
+    let dataset = PluginSpec {
+        name: "scores".into(),
+        params: serde_yaml::to_value(serde_json::json!({
+            "file": o.input.display().to_string(),
+            "validation": split,
+            "val_steps": s.val.len(),
+            "test_steps": s.test.len(),
+            "change_points": o.change_points,
+            "sigma": s.test_sigma.is_some(),
+        }))
+        .unwrap_or_default(),
+    };
+    let cells = specs
+        .iter()
+        .zip(r)
+        .map(|(spec, r)| Cell {
+            id: r.dir_name.clone(),
+            axes: vec![("calibrator".into(), r.label.clone())],
+            config: CellConfig {
+                seed: o.seed,
+                alpha: o.alpha,
+                dataset: dataset.clone(),
+                model: PluginSpec::named("external"),
+                estimator: PluginSpec::named(if s.test_sigma.is_some() {
+                    "sigma_column"
+                } else {
+                    "none"
+                }),
+                region: PluginSpec::named("external"),
+                calibrator: spec.clone(),
+                train: Default::default(),
+                metrics: Default::default(),
+                output: Default::default(),
+            },
+        })
+        .collect();
+    Experiment {
+        name: "calibrate".into(),
+        file: o.input.clone(),
+        base_dir: o.out.clone(),
+        axes: vec!["calibrator".into()],
+        cells,
+        source: String::new(),
+        tables: Vec::new(),
+        plugins: Default::default(),
+        notices: Vec::new(),
+    }
+}
+
+/// `--out` must be empty (but for the lock) or the output of this same invocation
+/// (equal manifests: then every file is rewritten and no cell is left over). Anything
+/// else is refused, naming what differs: calibrate never deletes files.
+fn refuse_other_output(out: &Path, exp: &Experiment) -> Result<()> {
+    let entries: Vec<String> = std::fs::read_dir(out)
+        .map_err(|e| Error::usage(format!("{}: {e}", out.display())))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n != crate::output::lock::LOCK_FILE)
+        .collect();
+    if entries.is_empty() {
+        return Ok(());
+    }
+    let why = match crate::output::reader::read_manifest(out) {
+        Ok(old) => {
+            let d = crate::output::reader::manifest_differences(&old, exp);
+            if d.is_empty() {
+                return Ok(());
+            }
+            let shown: Vec<&str> = d.iter().take(3).map(String::as_str).collect();
+            format!(
+                "it holds the output of another invocation ({})",
+                shown.join("; ")
+            )
+        }
+        Err(_) => format!(
+            "it is not empty and holds no calibrate output ({})",
+            entries.join(", ")
+        ),
+    };
+    Err(Error::usage(format!(
+        "--out {}: {why}; choose another --out, or remove the directory first (cuqds \
+         calibrate never deletes files)",
+        out.display()
+    )))
+}
+
+/// Everything `cuqds run` writes for its cells: `config.yaml`, per cell
+/// `steps.parquet` and `result.json`, then the summaries, timings and tables (the same
+/// [`RunWriter::write_summary`], so that `cuqds tables` re-renders the same tables).
+fn write_outputs(
+    o: &Options,
+    exp: &Experiment,
+    s: &Streams,
+    results: &[CalibratorResult],
+) -> Result<String> {
     let w = RunWriter::at(o.out.clone());
-    for r in results {
+    w.write_manifest(exp)?;
+    let info = std::sync::Arc::new(cuqds_contract::DatasetInfo {
+        protocol: format!(
+            "external score stream {} (cuqds calibrate): {} validation and {} test steps, alpha = {}{}",
+            o.input.display(),
+            s.val.len(),
+            s.test.len(),
+            o.alpha,
+            if s.test_sigma.is_some() { ", sigma from the file" } else { ", no sigma: half-widths and interval scores in score units" }
+        ),
+        change_points: o.change_points.clone(),
+        skipped: Vec::new(),
+    });
+    let mut done = Vec::new();
+    for (r, cell) in results.iter().zip(&exp.cells) {
         let meta = vec![
             ("cuqds.calibrator".to_string(), r.label.clone()),
             ("cuqds.input".to_string(), o.input.display().to_string()),
@@ -308,33 +463,18 @@ fn write_outputs(o: &Options, s: &Streams, results: &[CalibratorResult]) -> Resu
             ),
         ];
         w.write_steps_table(&r.dir_name, steps_columns(s, r), meta)?;
+        let result = CellResult {
+            cell: cell.clone(),
+            metrics: r.metrics.clone(),
+            ns_per_step: Some(r.ns_per_step),
+            info: info.clone(),
+            strata: None,
+            per_horizon: None,
+        };
+        w.write_result(&result)?;
+        done.push(result);
     }
-    w.write_summary_files(&Summary {
-        labels: vec![(
-            "calibrator".into(),
-            results.iter().map(|r| r.label.clone()).collect(),
-        )],
-        entries: results
-            .iter()
-            .map(|r| SummaryEntry {
-                cell: r.dir_name.clone(),
-                axes: None,
-                calibrator: Some(r.label.clone()),
-                metrics: records::metric_map(&r.metrics),
-            })
-            .collect(),
-        metrics: results.iter().map(|r| &r.metrics).collect(),
-        meta: vec![("cuqds.input".into(), o.input.display().to_string())],
-    })?;
-    w.write_timings(
-        &results
-            .iter()
-            .map(|r| (r.dir_name.clone(), records::Metric(Some(r.ns_per_step))))
-            .collect(),
-    )?;
-    let md = league_table(o, s, results);
-    w.write_tables(&md, &[])?;
-    Ok(md)
+    Ok(w.write_summary(exp, &done)?)
 }
 
 /// Per-step columns of one calibrator: step, score, [sigma,] q, covered, half_width.
@@ -366,31 +506,6 @@ fn steps_columns(s: &Streams, r: &CalibratorResult) -> Vec<(String, Column)> {
         cols.insert(2, ("sigma".into(), some(sg)));
     }
     cols
-}
-
-/// The league table of the calibrators (Markdown, with a heading).
-fn league_table(o: &Options, s: &Streams, results: &[CalibratorResult]) -> String {
-    let with_time: Vec<Metrics> = results
-        .iter()
-        .map(|r| {
-            let mut m = r.metrics.clone();
-            m.push(names::NS_PER_STEP, Some(r.ns_per_step));
-            m
-        })
-        .collect();
-    let rows: Vec<(Vec<String>, &Metrics)> = results
-        .iter()
-        .zip(&with_time)
-        .map(|(r, m)| (vec![r.label.clone()], m))
-        .collect();
-    format!(
-        "# cuqds calibrate: {}\n\n{} validation and {} test steps, alpha = {}\n\n{}\n",
-        o.input.display(),
-        s.val.len(),
-        s.test.len(),
-        o.alpha,
-        tables::markdown(&["calibrator".to_string()], &rows, names::CALIBRATE_TABLE)
-    )
 }
 
 #[cfg(test)]
@@ -476,6 +591,22 @@ mod tests {
         // No sigma column: sigma = 1, (2 + 10) / 2.
         s.test_sigma = None;
         assert_eq!(run(&s), 6.0);
+    }
+
+    #[test]
+    fn finite_interval_score_skips_infinite_thresholds() {
+        // alpha 0.5, sigma 1: step 0 covered (2·1), step 1 infinite q, step 2 missed by
+        // 2 (2·1 + (2/0.5)·2 = 10), step 3 finite q with an infinite score.
+        let (s, q) = ([0.5, 0.5, 3.0], [1.0, f64::INFINITY, 1.0]);
+        assert_eq!(finite_interval_score(0.5, &s, &q, |_| 1.0), Some(6.0));
+        let all = metrics::uq::interval_score(0.5, &s, &q, |_| 1.0);
+        assert_eq!(all, Some(f64::INFINITY));
+        let e = finite_interval_score(0.5, &[f64::INFINITY], &[1.0], |_| 1.0);
+        assert_eq!(e, Some(f64::INFINITY), "a real miss stays infinite");
+        assert_eq!(
+            finite_interval_score(0.5, &[1.0], &[f64::INFINITY], |_| 1.0),
+            None
+        );
     }
 
     #[test]
