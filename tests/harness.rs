@@ -739,6 +739,13 @@ fn leaderboard_of_three_seeds_matches_a_hand_computation() {
         tex.contains("\\label{tab:leaderboard}") && tex.contains("\\textbf{"),
         "{tex}"
     );
+    // The comparison figure: mean ± std over the seeds, the window stated, titles from
+    // axis values (no internal group numbers).
+    let svg = std::fs::read_to_string(out.join("plots/compare-01.svg")).unwrap();
+    assert!(svg.contains("mean ± std over 3 seeds") && svg.contains("oracle / split_cp"));
+    let group = std::fs::read_to_string(out.join("plots/group-01.svg")).unwrap();
+    assert!(group.contains("trailing window of 20 test steps") && group.contains("seed=1"));
+    assert!(!group.contains("group 1"));
 }
 
 /// `cuqds calibrate` writes a run directory that `tables`, `plot` and `check` accept

@@ -1,7 +1,10 @@
 //! Plots of a run (SPEC §8): per training group, one figure with one line per
-//! calibrator — rolling coverage with the 1 − alpha line, the threshold q_t, and the
-//! half-width q_t·sigma_t over the test stream — with known change points marked; and
-//! the reliability of raw sigma, one line per estimator ([`reliability`]).
+//! calibrator — rolling coverage over a stated trailing window with the 1 − alpha line,
+//! the threshold q_t, and the rolling median of the half-width q_t·sigma_t (raw
+//! half-widths are spikes that hide the level) over the test stream — with known change
+//! points marked; the comparison across estimators and calibrators, mean ± std over
+//! seeds ([`compare`]); and the reliability of raw sigma, one line per estimator
+//! ([`reliability`]). Titles name the figure's axis values, never an internal index.
 //! Written as SVG always and as PNG when a TrueType font is available for the labels
 //! (`CUQDS_FONT`, else DejaVu Sans or Liberation Sans from the system font folders).
 use crate::config::{Cell, Experiment};
@@ -9,6 +12,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
+mod compare;
 mod gallery;
 mod reliability;
 mod retention;
@@ -18,7 +22,30 @@ struct Series {
     label: String,
     rolling: Vec<(f64, f64)>,
     q: Vec<(f64, f64)>,
+    /// Rolling median of the half-width.
     width: Vec<(f64, f64)>,
+}
+
+/// The trailing window of the rolling curves for a stream of `len` steps: 1/40 of the
+/// stream, between 20 and 500 steps.
+fn window_of(len: usize) -> usize {
+    (len / 40).clamp(20, 500)
+}
+
+/// The rolling median of the last `window` finite values at every `step`-th position
+/// from the first full window on (an infinite median is left out).
+fn rolling_median(v: &[Option<f64>], window: usize, step: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
+    let mut t = window.saturating_sub(1);
+    while t < v.len() {
+        let mut w: Vec<f64> = v[t + 1 - window..=t].iter().flatten().copied().collect();
+        w.sort_by(f64::total_cmp);
+        if let Some(m) = crate::metrics::quantile_sorted(&w, 0.5).filter(|m| m.is_finite()) {
+            out.push((t as f64, m));
+        }
+        t += step.max(1);
+    }
+    out
 }
 
 /// `covered`, `q` and `half_width` of a steps file.
@@ -100,42 +127,55 @@ fn colour(i: usize) -> RGBAColor {
     RGBColor(r, g, b).mix(if i < 10 { 1.0 } else { 0.55 })
 }
 
-fn panel<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-    title: &str,
-    series: &[(String, Vec<(f64, f64)>)],
-    len: usize,
+/// One panel of a stacked figure: its title, y-axis label and lines.
+struct Panel<'a> {
+    title: String,
+    y_desc: &'a str,
+    series: Vec<(String, Vec<(f64, f64)>)>,
+    /// A shaded band (t, low, high) per line, in the line's colour (empty: none).
+    bands: Vec<Vec<(f64, f64, f64)>>,
+    /// A horizontal reference line (1 − alpha).
     target: Option<f64>,
-    change_points: &[usize],
     legend: bool,
-) -> Result<(), String> {
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+}
+
+/// The y range of a panel: its lines, bands and target (0..1 when empty).
+fn y_range(p: &Panel) -> (f64, f64) {
+    let ys = p.series.iter().flat_map(|(_, pts)| pts.iter().map(|q| q.1));
+    let bands = p.bands.iter().flatten().flat_map(|b| [b.1, b.2]);
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for (_, pts) in series {
-        for &(_, y) in pts {
-            lo = lo.min(y);
-            hi = hi.max(y);
-        }
-    }
-    if let Some(t) = target {
-        lo = lo.min(t);
-        hi = hi.max(t);
+    for y in ys.chain(bands).chain(p.target) {
+        lo = lo.min(y);
+        hi = hi.max(y);
     }
     if !lo.is_finite() || !hi.is_finite() {
         (lo, hi) = (0.0, 1.0);
     }
+    (lo, hi)
+}
+
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    p: &Panel,
+    len: usize,
+    change_points: &[usize],
+) -> Result<(), String> {
+    let (title, series, target, legend) = (p.title.as_str(), &p.series, p.target, p.legend);
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+    let (lo, hi) = y_range(p);
     let pad = ((hi - lo) * 0.05).max(1e-9);
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 18))
         .margin(8)
         .margin_right(30)
-        .x_label_area_size(28)
-        .y_label_area_size(56)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
         .build_cartesian_2d(0f64..len.max(1) as f64, (lo - pad)..(hi + pad))
         .map_err(err)?;
     chart
         .configure_mesh()
         .x_desc("test step")
+        .y_desc(p.y_desc)
         .x_label_formatter(&|x| format!("{x:.0}"))
         .light_line_style(WHITE)
         .draw()
@@ -158,6 +198,18 @@ fn panel<DB: DrawingBackend>(
             .label(format!("1 − alpha = {t}"))
             .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLACK.stroke_width(2)));
     }
+    for (i, band) in p.bands.iter().enumerate().filter(|(_, b)| b.len() > 1) {
+        let outline = band
+            .iter()
+            .map(|b| (b.0, b.2))
+            .chain(band.iter().rev().map(|b| (b.0, b.1)));
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                outline.collect::<Vec<_>>(),
+                colour(i).mix(0.18).filled(),
+            )))
+            .map_err(err)?;
+    }
     for (i, (label, pts)) in series.iter().enumerate() {
         let colour = colour(i);
         chart
@@ -178,53 +230,51 @@ fn panel<DB: DrawingBackend>(
     Ok(())
 }
 
-fn figure<DB: DrawingBackend>(
-    root: DrawingArea<DB, Shift>,
-    title: &str,
-    series: &[Series],
-    len: usize,
-    alpha: f64,
-    cps: &[usize],
-) -> Result<(), String> {
+fn figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &GroupFigure) -> Result<(), String> {
     root.fill(&WHITE).map_err(|e| e.to_string())?;
     let root = root
-        .titled(title, ("sans-serif", 20))
+        .titled(f.title, ("sans-serif", 20))
         .map_err(|e| e.to_string())?;
     let parts = root.split_evenly((3, 1));
-    let pick = |f: fn(&Series) -> &Vec<(f64, f64)>| {
-        series
+    let pick = |g: fn(&Series) -> &Vec<(f64, f64)>| {
+        f.series
             .iter()
-            .map(|s| (s.label.clone(), f(s).clone()))
+            .map(|s| (s.label.clone(), g(s).clone()))
             .collect::<Vec<_>>()
     };
+    let w = f.window;
     // One legend (top panel); the colours are the same in all three.
-    panel(
-        &parts[0],
-        "rolling coverage",
-        &pick(|s| &s.rolling),
-        len,
-        Some(1.0 - alpha),
-        cps,
-        true,
-    )?;
-    panel(
-        &parts[1],
-        "threshold q_t (finite values)",
-        &pick(|s| &s.q),
-        len,
-        None,
-        cps,
-        false,
-    )?;
-    panel(
-        &parts[2],
-        "half-width q_t·sigma_t, m (finite values)",
-        &pick(|s| &s.width),
-        len,
-        None,
-        cps,
-        false,
-    )?;
+    let panels = [
+        Panel {
+            title: format!("rolling coverage (trailing window of {w} test steps)"),
+            y_desc: "coverage",
+            series: pick(|s| &s.rolling),
+            bands: Vec::new(),
+            target: Some(1.0 - f.alpha),
+            legend: true,
+        },
+        Panel {
+            title: "threshold q_t (finite values)".into(),
+            y_desc: "q_t (score units)",
+            series: pick(|s| &s.q),
+            bands: Vec::new(),
+            target: None,
+            legend: false,
+        },
+        Panel {
+            title: format!(
+                "half-width q_t·sigma_t: rolling median over {w} test steps (finite values)"
+            ),
+            y_desc: f.width_desc,
+            series: pick(|s| &s.width),
+            bands: Vec::new(),
+            target: None,
+            legend: false,
+        },
+    ];
+    for (area, p) in parts.iter().zip(&panels) {
+        panel(area, p, f.len, f.change_points)?;
+    }
     root.present().map_err(|e| e.to_string())
 }
 
@@ -347,14 +397,24 @@ struct GroupFigure<'a> {
     title: &'a str,
     series: &'a [Series],
     len: usize,
+    window: usize,
     alpha: f64,
     change_points: &'a [usize],
+    width_desc: &'a str,
 }
 
 impl Figure for GroupFigure<'_> {
     fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
-        let s = self;
-        figure(root, s.title, s.series, s.len, s.alpha, s.change_points)
+        figure(root, self)
+    }
+}
+
+/// The y label of half-widths: metres, or score units for `cuqds calibrate`'s external
+/// streams (no trajectories).
+fn width_desc(exp: &Experiment) -> &'static str {
+    match exp.cells.first().map(|c| c.config.model.name.as_str()) {
+        Some("external") => "half-width (score units × sigma)",
+        _ => "half-width (m)",
     }
 }
 
@@ -379,13 +439,15 @@ pub fn plot_run(
             .filter(|(a, _)| a != "calibrator")
             .cloned()
             .collect();
-        let title = titled(&exp.name, &format!("group {}", g + 1), &key);
+        let title = titled(&exp.name, "calibrators over the test stream", &key);
         let fig = GroupFigure {
             title: &title,
             series: &series,
             len,
+            window: window_of(len),
             alpha: c0.config.alpha,
             change_points,
+            width_desc: width_desc(exp),
         };
         let stem = format!("group-{:02}", g + 1);
         written.extend(write_figure(
@@ -396,14 +458,21 @@ pub fn plot_run(
             &fig,
         )?);
     }
+    written.extend(compare::plot_compare(
+        dir,
+        exp,
+        change_points,
+        font.is_some(),
+    )?);
     written.extend(reliability::plot_reliability(dir, exp, font.is_some())?);
     written.extend(gallery::plot_gallery(dir, exp, font.is_some())?);
     written.extend(retention::plot_retention(dir, exp, font.is_some())?);
     Ok(written)
 }
 
-/// One series per calibrated cell of a group that has steps (rolling coverage, q_t
-/// and half-width, thinned to 2,000 points), and the length of the test stream.
+/// One series per calibrated cell of a group that has steps (rolling coverage and q_t
+/// thinned to 2,000 points, the half-width's rolling median at 1,000), and the length
+/// of the test stream.
 fn group_series(
     dir: &Path,
     exp: &Experiment,
@@ -421,7 +490,7 @@ fn group_series(
             continue; // no estimator: nothing calibrated to plot
         }
         len = cov.len();
-        let window = (len / 40).clamp(20, 500);
+        let window = window_of(len);
         let points =
             |v: &[Option<f64>]| thin(v.iter().enumerate().map(|(t, v)| (t as f64, *v)), len, 2000);
         series.push(Series {
@@ -432,7 +501,7 @@ fn group_series(
                 2000,
             ),
             q: points(&q),
-            width: points(&w),
+            width: rolling_median(&w, window, (len / 1000).max(1)),
         });
     }
     Ok((series, len))
