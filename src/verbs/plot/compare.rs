@@ -8,12 +8,9 @@
 //! `plots/compare-NN.{svg,png}`.
 //!
 //! The seeds' streams are compared step by step, so they are cut to the shortest one.
-use super::{
-    cells_by, read_steps, rolling, titled, width_desc, window_of, write_figure, Figure, Panel,
-};
+use super::{cells_by, read_steps, rolling, titled, width_desc, window_of, write_figure};
+use super::{Panel, Stacked};
 use crate::config::{Cell, Experiment};
-use plotters::coord::Shift;
-use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
 /// At most this many points per curve.
@@ -142,70 +139,52 @@ fn lines(dir: &Path, cells: &[&Cell], shown: &[&str]) -> Result<(Vec<Line>, usiz
     Ok((out, window, len))
 }
 
-/// The two-panel comparison figure.
-struct CompareFigure<'a> {
-    title: &'a str,
-    lines: &'a [Line],
-    len: usize,
+/// The two panels of a comparison figure: rolling coverage (with the legend) and the
+/// mean half-width, each line with its band (coverage bands clamped to [0, 1]).
+fn compare_panels<'a>(
+    lines: &[Line],
     window: usize,
     alpha: f64,
-    change_points: &'a [usize],
     width_desc: &'a str,
-}
-
-impl Figure for CompareFigure<'_> {
-    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
-        root.fill(&WHITE).map_err(|e| e.to_string())?;
-        let root = root
-            .titled(self.title, ("sans-serif", 20))
-            .map_err(|e| e.to_string())?;
-        let parts = root.split_evenly((2, 1));
-        // `clamp`: the band of a coverage stays within [0, 1].
-        let pick = |f: fn(&Line) -> &Vec<(f64, f64, f64)>, clamp: (f64, f64)| {
-            let series = self
-                .lines
-                .iter()
-                .map(|l| (l.label.clone(), f(l).iter().map(|p| (p.0, p.1)).collect()))
-                .collect();
-            let bands = self
-                .lines
-                .iter()
-                .map(|l| {
-                    f(l).iter()
-                        .map(|p| (p.0, (p.1 - p.2).max(clamp.0), (p.1 + p.2).min(clamp.1)))
-                        .collect()
-                })
-                .collect();
-            (series, bands)
-        };
-        let w = self.window;
-        let (cov, cov_bands) = pick(|l| &l.coverage, (0.0, 1.0));
-        let (width, width_bands) = pick(|l| &l.width, (0.0, f64::INFINITY));
-        let panels = [
-            Panel {
-                title: format!("rolling coverage (trailing window of {w} test steps)"),
-                y_desc: "coverage",
-                series: cov,
-                bands: cov_bands,
-                target: Some(1.0 - self.alpha),
-                legend: true,
-            },
-            Panel {
-                title: format!(
-                    "mean half-width q_t·sigma_t over the window of {w} steps (finite values)"
-                ),
-                y_desc: self.width_desc,
-                series: width,
-                bands: width_bands,
-                target: None,
-                legend: false,
-            },
-        ];
-        for (area, p) in parts.iter().zip(&panels) {
-            super::panel(area, p, self.len, self.change_points)?;
-        }
-        root.present().map_err(|e| e.to_string())
-    }
+) -> Vec<Panel<'a>> {
+    let pick = |f: fn(&Line) -> &Vec<(f64, f64, f64)>, clamp: (f64, f64)| {
+        let series = lines
+            .iter()
+            .map(|l| (l.label.clone(), f(l).iter().map(|p| (p.0, p.1)).collect()))
+            .collect();
+        let bands = lines
+            .iter()
+            .map(|l| {
+                f(l).iter()
+                    .map(|p| (p.0, (p.1 - p.2).max(clamp.0), (p.1 + p.2).min(clamp.1)))
+                    .collect()
+            })
+            .collect();
+        (series, bands)
+    };
+    let w = window;
+    let (cov, cov_bands) = pick(|l| &l.coverage, (0.0, 1.0));
+    let (width, width_bands) = pick(|l| &l.width, (0.0, f64::INFINITY));
+    vec![
+        Panel {
+            title: format!("rolling coverage (trailing window of {w} test steps)"),
+            y_desc: "coverage",
+            series: cov,
+            bands: cov_bands,
+            target: Some(1.0 - alpha),
+            legend: true,
+        },
+        Panel {
+            title: format!(
+                "mean half-width q_t·sigma_t over the window of {w} steps (finite values)"
+            ),
+            y_desc: width_desc,
+            series: width,
+            bands: width_bands,
+            target: None,
+            legend: false,
+        },
+    ]
 }
 
 /// Write `plots/compare-<n>.svg` (and `.png` with a font) per block with at least two
@@ -246,14 +225,11 @@ pub fn plot_compare(
             n => format!("estimators × calibrators, mean ± std over {n} seeds"),
         };
         let title = titled(&exp.name, &what, key);
-        let fig = CompareFigure {
+        let fig = Stacked {
             title: &title,
-            lines: &lines,
+            panels: compare_panels(&lines, window, cells[0].config.alpha, width_desc(exp)),
             len,
-            window,
-            alpha: cells[0].config.alpha,
             change_points,
-            width_desc: width_desc(exp),
         };
         let stem = format!("compare-{:02}", g + 1);
         written.extend(write_figure(dir, &stem, (1100, 800), png, &fig)?);

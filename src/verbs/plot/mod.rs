@@ -230,27 +230,28 @@ fn panel<DB: DrawingBackend>(
     Ok(())
 }
 
-fn figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &GroupFigure) -> Result<(), String> {
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let root = root
-        .titled(f.title, ("sans-serif", 20))
-        .map_err(|e| e.to_string())?;
-    let parts = root.split_evenly((3, 1));
+/// The three panels of a group figure: rolling coverage (with the legend; the
+/// colours are the same in all three), q_t, and the half-width's rolling median.
+fn group_panels<'a>(
+    series: &[Series],
+    window: usize,
+    alpha: f64,
+    width_desc: &'a str,
+) -> Vec<Panel<'a>> {
     let pick = |g: fn(&Series) -> &Vec<(f64, f64)>| {
-        f.series
+        series
             .iter()
             .map(|s| (s.label.clone(), g(s).clone()))
             .collect::<Vec<_>>()
     };
-    let w = f.window;
-    // One legend (top panel); the colours are the same in all three.
-    let panels = [
+    let w = window;
+    vec![
         Panel {
             title: format!("rolling coverage (trailing window of {w} test steps)"),
             y_desc: "coverage",
             series: pick(|s| &s.rolling),
             bands: Vec::new(),
-            target: Some(1.0 - f.alpha),
+            target: Some(1.0 - alpha),
             legend: true,
         },
         Panel {
@@ -265,17 +266,36 @@ fn figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &GroupFigure) -> 
             title: format!(
                 "half-width q_t·sigma_t: rolling median over {w} test steps (finite values)"
             ),
-            y_desc: f.width_desc,
+            y_desc: width_desc,
             series: pick(|s| &s.width),
             bands: Vec::new(),
             target: None,
             legend: false,
         },
-    ];
-    for (area, p) in parts.iter().zip(&panels) {
-        panel(area, p, f.len, f.change_points)?;
+    ]
+}
+
+/// A titled figure of panels stacked over the test stream (the group and comparison
+/// figures).
+struct Stacked<'a> {
+    title: &'a str,
+    panels: Vec<Panel<'a>>,
+    len: usize,
+    change_points: &'a [usize],
+}
+
+impl Figure for Stacked<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let root = root
+            .titled(self.title, ("sans-serif", 20))
+            .map_err(|e| e.to_string())?;
+        let parts = root.split_evenly((self.panels.len(), 1));
+        for (area, p) in parts.iter().zip(&self.panels) {
+            panel(area, p, self.len, self.change_points)?;
+        }
+        root.present().map_err(|e| e.to_string())
     }
-    root.present().map_err(|e| e.to_string())
 }
 
 /// A figure that draws on any plotters backend (SVG always, PNG with a font).
@@ -392,23 +412,6 @@ fn cells_by<'a>(exp: &'a Experiment, except: &[&str]) -> Vec<CellGroup<'a>> {
     out
 }
 
-/// The rolling-coverage figure of one training group.
-struct GroupFigure<'a> {
-    title: &'a str,
-    series: &'a [Series],
-    len: usize,
-    window: usize,
-    alpha: f64,
-    change_points: &'a [usize],
-    width_desc: &'a str,
-}
-
-impl Figure for GroupFigure<'_> {
-    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
-        figure(root, self)
-    }
-}
-
 /// The y label of half-widths: metres, or score units for `cuqds calibrate`'s external
 /// streams (no trajectories).
 fn width_desc(exp: &Experiment) -> &'static str {
@@ -440,14 +443,11 @@ pub fn plot_run(
             .cloned()
             .collect();
         let title = titled(&exp.name, "calibrators over the test stream", &key);
-        let fig = GroupFigure {
+        let fig = Stacked {
             title: &title,
-            series: &series,
+            panels: group_panels(&series, window_of(len), c0.config.alpha, width_desc(exp)),
             len,
-            window: window_of(len),
-            alpha: c0.config.alpha,
             change_points,
-            width_desc: width_desc(exp),
         };
         let stem = format!("group-{:02}", g + 1);
         written.extend(write_figure(
