@@ -77,6 +77,19 @@ fn bad_configs_give_exact_messages() {
             format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{rows: [seed], metrics: [cr]}}\n"),
             "tables[0].rows[0]: unknown axis `seed`; known: calibrator, model, estimator".into(),
         ),
+        // Leaderboard options (issue 24): metrics of the harness, a reference that exists.
+        (
+            format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{leaderboard: {{metrics: [cr, crr]}}}}\n"),
+            "tables[0].leaderboard.metrics[1]: unknown metric `crr`".into(),
+        ),
+        (
+            format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{leaderboard: {{reference: {{calibrator: split_cp}}}}}}\n"),
+            "tables[0].leaderboard.reference.calibrator: `split_cp` matches no cell, so no row would be the reference; values of `calibrator`: none, p_control".into(),
+        ),
+        (
+            format!("{OK_BASE}matrix: {{calibrator: [none, p_control]}}\ntables:\n  - {{leaderboard: {{digits: 3, refrence: {{}}}}}}\n"),
+            "tables.[0]: unknown field `refrence`, expected one of `title`, `label`, `over`, `metrics`, `reference`, `compare`, `digits`, `where` (did you mean `reference`?)".into(),
+        ),
     ];
     for (yaml, want) in cases {
         let got = problems(&yaml);

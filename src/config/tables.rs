@@ -21,8 +21,10 @@ pub struct Pivot {
     pub filter: BTreeMap<String, Vec<String>>,
 }
 
-/// A table request in a config's `tables:` list.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A table request in a config's `tables:` list: chosen by its keys (`preset`,
+/// `leaderboard`, else a pivot), so that an unknown key is named in the error rather
+/// than "did not match any variant".
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum TableSpec {
     Preset {
@@ -34,6 +36,33 @@ pub enum TableSpec {
         leaderboard: LeaderboardSpec,
     },
     Pivot(Pivot),
+}
+
+impl<'de> Deserialize<'de> for TableSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct PresetForm {
+            preset: String,
+        }
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct LeaderboardForm {
+            leaderboard: LeaderboardSpec,
+        }
+        let v = serde_yaml::Value::deserialize(d)?;
+        let has = |k: &str| v.as_mapping().is_some_and(|m| m.contains_key(k));
+        let spec = if has("preset") {
+            serde_yaml::from_value::<PresetForm>(v).map(|p| TableSpec::Preset { preset: p.preset })
+        } else if has("leaderboard") {
+            serde_yaml::from_value::<LeaderboardForm>(v).map(|l| TableSpec::Leaderboard {
+                leaderboard: l.leaderboard,
+            })
+        } else {
+            serde_yaml::from_value(v).map(TableSpec::Pivot)
+        };
+        spec.map_err(serde::de::Error::custom)
+    }
 }
 
 /// The leaderboard over replicates (issue 24; evaluated by `report::leaderboard`): one
@@ -284,14 +313,14 @@ impl Checker<'_> {
     }
 
     /// `value` matches a cell's value of `axis` (its label or plugin name); a problem
-    /// listing the values if not.
-    fn value(&self, at: &str, axis: &str, value: &str, problems: &mut Problems) {
+    /// saying `so` (what follows) and listing the values if not.
+    fn value(&self, at: &str, axis: &str, value: &str, so: &str, problems: &mut Problems) {
         let have = (self.values)(axis);
         if !have.iter().any(|v| *v == value || plugin_name(v) == value) {
             problems.push(
                 at.to_string(),
                 format!(
-                    "`{value}` matches no cell, so the table would be empty; values of `{axis}`: {}",
+                    "`{value}` matches no cell, so {so}; values of `{axis}`: {}",
                     have.join(", ")
                 ),
             );
@@ -303,7 +332,7 @@ impl Checker<'_> {
             let at = format!("{at}.{axis}");
             if self.axis(&at, axis, problems) {
                 for w in wanted {
-                    self.value(&at, axis, w, problems);
+                    self.value(&at, axis, w, "the table would be empty", problems);
                 }
             }
         }
@@ -328,7 +357,7 @@ fn check_leaderboard(c: &Checker, at: &str, l: &LeaderboardSpec, problems: &mut 
     for (axis, value) in &l.reference {
         let at = format!("{at}.reference.{axis}");
         if c.axis(&at, axis, problems) {
-            c.value(&at, axis, value, problems);
+            c.value(&at, axis, value, "no row would be the reference", problems);
         }
     }
     c.filter(&format!("{at}.where"), &l.filter, problems);

@@ -647,5 +647,25 @@ mod tests {
             }
         );
         assert!(matches!(&specs[1], TableSpec::Pivot(p) if p.rows == ["calibrator"]));
+        // Leaderboards: the preset, and the options over the defaults.
+        let specs: Vec<TableSpec> = serde_yaml::from_str(
+            "[{preset: leaderboard}, {leaderboard: {reference: {calibrator: split_cp}, digits: 2}}]",
+        )
+        .unwrap();
+        assert!(matches!(&specs[0], TableSpec::Preset { preset } if preset == "leaderboard"));
+        let TableSpec::Leaderboard { leaderboard: l } = &specs[1] else {
+            panic!("{specs:?}")
+        };
+        assert_eq!((l.digits, l.over.as_str()), (2, "seed"));
+        assert_eq!(
+            l.reference.get("calibrator").map(String::as_str),
+            Some("split_cp")
+        );
+        assert_eq!(l.metrics, crate::config::LeaderboardSpec::default().metrics);
+        // An unknown key is named, not "did not match any variant".
+        let e = serde_yaml::from_str::<Vec<TableSpec>>("[{preset: accuracy, title: x}]")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown field `title`"), "{e}");
     }
 }
