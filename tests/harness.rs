@@ -173,6 +173,19 @@ matrix:
   calibrator: [none, split_cp, {name: p_control, params: {beta: 0.05}}]
 ";
 
+/// `cuqds run CFG --out OUT -q`, which must succeed; returns OUT.
+fn run_quietly(cfg: &Path, out: &Path) -> PathBuf {
+    let o = cuqds(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out.to_path_buf()
+}
+
 fn run_tiny(dir: &Path) -> PathBuf {
     let cfg = dir.join("tiny.yaml");
     std::fs::write(&cfg, TINY).unwrap();
@@ -682,15 +695,7 @@ fn leaderboard_of_three_seeds_matches_a_hand_computation() {
         "matrix:\n  seed: [1, 2, 3]\n  estimator: [constant, oracle]\n",
     );
     std::fs::write(&cfg, three).unwrap();
-    let out = tmp.path().join("out");
-    let o = cuqds(&[
-        "run",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = run_quietly(&cfg, &tmp.path().join("out"));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     // interval_score of (estimator, seed) at calibrator split_cp.

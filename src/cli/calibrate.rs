@@ -8,7 +8,9 @@ use std::path::PathBuf;
 pub struct Args {
     /// Score file: .parquet or .csv, one row per step in stream order.
     pub input: PathBuf,
-    /// Output directory.
+    /// Output directory (a run directory that `plot`, `tables` and `check` read): empty,
+    /// or the output of this same invocation, which is rewritten; anything else is
+    /// refused (calibrate never deletes files).
     #[arg(long)]
     pub out: PathBuf,
     /// Target miscoverage.

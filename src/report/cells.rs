@@ -47,6 +47,7 @@ fn cell_table(
     Table {
         title: title.to_string(),
         data: Some((header.clone(), data)),
+        label_cols: header.len() - present.len(),
         header,
         rows: body,
     }

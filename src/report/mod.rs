@@ -43,6 +43,8 @@ pub struct Table {
     pub rows: Vec<Vec<String>>,
     /// The CSV form, numbers at full precision (header, lines); `None`: the text cells.
     pub data: Option<(Vec<String>, Vec<Vec<String>>)>,
+    /// The leading label columns (left-aligned in LaTeX).
+    pub label_cols: usize,
 }
 
 /// A table of `tables.md`, `tables.tex` and `tables/*.csv`: a pivot or per-cell table,
@@ -250,6 +252,7 @@ fn pivot_with(p: &Pivot, rows: &[SummaryRow], text: &EntryText) -> Option<Table>
         header,
         rows: out,
         data: Some((data_header, data)),
+        label_cols: row_axes.len().max(1),
     })
 }
 
@@ -383,7 +386,14 @@ impl Table {
             .iter()
             .map(|r| r.iter().map(|c| tex(c)).collect())
             .collect();
-        tex_table(&tex(&self.title), &label_of(&self.title), &header, &rows, 1)
+        let left = self.label_cols;
+        tex_table(
+            &tex(&self.title),
+            &label_of(&self.title),
+            &header,
+            &rows,
+            left,
+        )
     }
 }
 
