@@ -563,17 +563,22 @@ mod tests {
         }
     }
 
-    /// A 3-seed toy: every number against a hand computation.
-    #[test]
-    fn three_seeds_against_a_hand_computation() {
-        let rows = vec![
+    /// Two estimators × three seeds at one calibrator.
+    fn toy() -> Vec<SummaryRow> {
+        vec![
             row("constant", "1", 0.88, 10.0),
             row("constant", "2", 0.90, 12.0),
             row("constant", "3", 0.92, 14.0),
             row("gpr(variant=paper)", "1", 0.85, 9.0),
             row("gpr(variant=paper)", "2", 0.87, 10.0),
             row("gpr(variant=paper)", "3", 0.86, 12.5),
-        ];
+        ]
+    }
+
+    /// A 3-seed toy: every number against a hand computation.
+    #[test]
+    fn three_seeds_against_a_hand_computation() {
+        let rows = toy();
         let l = leaderboard(&LeaderboardSpec::default(), &rows, Some(0.9)).unwrap();
         // Rows: the two estimators (the calibrator does not vary, so it is not shown).
         assert_eq!(l.shown, ["estimator"]);
@@ -607,6 +612,13 @@ mod tests {
         // 0.90 against gpr's 0.86).
         assert!(g.entries[1].best && !c.entries[1].best);
         assert!(c.entries[0].best && !g.entries[0].best);
+    }
+
+    /// The toy's Markdown, CSV and LaTeX: bold best, `*`, `ref`, full-precision numbers.
+    #[test]
+    fn three_seeds_rendered() {
+        let rows = toy();
+        let l = leaderboard(&LeaderboardSpec::default(), &rows, Some(0.9)).unwrap();
         // Markdown: bold best, the star where the interval excludes 0, `ref`.
         let md = l.markdown();
         let cells = |start: &str| -> Vec<Vec<String>> {
