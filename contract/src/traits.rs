@@ -105,6 +105,62 @@ pub trait Calibrator: Send {
     }
     /// A copy of the current state (the validated state is shared by test runs).
     fn clone_box(&self) -> Box<dyn Calibrator>;
+
+    // Group-conditional calibration (SPEC §6 "Groups"; issue 19, item 2). The
+    // pipeline passes each step's groups, computed from its inputs and sigma only
+    // (never from its outcome), with its threshold and its update. The defaults ignore
+    // them, so a calibrator that does not override these is exactly the marginal rule
+    // above, and `run_grouped` is its `run`: every existing result stays bit-identical.
+
+    /// The threshold q_{t-1} for a step in `groups` (see [`GroupStream::step`]).
+    fn threshold_in(&self, _groups: &[u32]) -> f64 {
+        self.threshold()
+    }
+    /// Observe the score of a step in `groups`.
+    fn update_in(&mut self, score: f64, _groups: &[u32]) {
+        self.update(score)
+    }
+    /// Feed a whole stream with its groups (`groups.len()` = `scores.len()`): append
+    /// q_{t-1} for each step, then update. The default ignores the groups and is
+    /// [`Calibrator::run`]; calibrators that read groups override it with the loop
+    /// `threshold_in` / `update_in`.
+    fn run_grouped(&mut self, scores: &[f64], _groups: GroupStream, thresholds: &mut Vec<f64>) {
+        self.run(scores, thresholds)
+    }
+}
+
+/// The group memberships of a stream of steps: step t belongs to the groups
+/// `ids[t·per_step .. (t+1)·per_step]`, one per grouping (e.g. its speed bin and its
+/// sigma bin; groupings may overlap, a step is in one group of each). Ids are global
+/// over the groupings (grouping k's bins follow grouping k−1's), so two groupings never
+/// share an id. With `per_step` 0 no step belongs to any group.
+#[derive(Debug, Clone, Copy)]
+pub struct GroupStream<'a> {
+    ids: &'a [u32],
+    per_step: usize,
+}
+
+impl<'a> GroupStream<'a> {
+    /// `ids.len()` must be a multiple of `per_step` (a `per_step` of 0 takes no ids).
+    pub fn new(ids: &'a [u32], per_step: usize) -> Self {
+        debug_assert!(per_step == 0 && ids.is_empty() || ids.len() % per_step.max(1) == 0);
+        Self { ids, per_step }
+    }
+    /// No groups at all.
+    pub const NONE: GroupStream<'static> = GroupStream {
+        ids: &[],
+        per_step: 0,
+    };
+    /// Groups per step (the number of groupings).
+    pub fn per_step(&self) -> usize {
+        self.per_step
+    }
+    /// The groups of step t (empty when `per_step` is 0 or t is past the stream).
+    #[inline]
+    pub fn step(&self, t: usize) -> &'a [u32] {
+        let k = self.per_step;
+        self.ids.get(t * k..(t + 1) * k).unwrap_or(&[])
+    }
 }
 
 /// The miss indicator e_t = 1{s_t > q}: covered means `s <= q` (inclusive), so an

@@ -16,6 +16,8 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     eci,
     agaci,
     nexcp,
+    mondrian,
+    mvp,
 ]);
 
 /// Shared pieces of the salesforce/online_conformal conventions (not a plugin).

@@ -49,6 +49,13 @@ pub const VARIANTS: &[(&str, &str)] = &[
     ("eci", "{variant: cutoff}"),
     ("eci", "{variant: integral}"),
     ("window_cp", "{window: 20}"),
+    (
+        "mondrian",
+        "{calibrator: {name: aci, params: {clipped: true}}, min_steps: 1}",
+    ),
+    ("mondrian", "{calibrator: dtaci}"),
+    ("mvp", "{normalize_by_counts: false}"),
+    ("mvp", "{bound: 20.0, n_buckets: 100}"),
     ("spci", "{window: 60, lags: 5}"),
 ];
 
