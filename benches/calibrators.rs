@@ -2,8 +2,10 @@
 //! Run with `cargo bench --bench calibrators`; prints steps per second per calibrator
 //! (every registered one with its defaults, then the options in `OPTIONS`), the median
 //! of `CUQDS_BENCH_RUNS` runs (default 5). The machine may be shared: report what else
-//! ran.
-use cuqds::contract::{BuildCtx, PluginSpec};
+//! ran. The group-conditional calibrators (`GROUPED`) also run with groups: two
+//! overlapping groupings per step (5 and 3 groups, as speed and heading bins), fed
+//! through `run_grouped` as the pipeline does.
+use cuqds::contract::{BuildCtx, GroupStream, PluginSpec};
 use cuqds::plugins::CALIBRATORS;
 use std::time::Instant;
 
@@ -15,6 +17,14 @@ const OPTIONS: &[(&str, &str)] = &[
     ("dtaci", "{space: radius}"),
     ("eci", "{variant: cutoff}"),
     ("eci", "{variant: integral}"),
+];
+
+/// Calibrators that read groups: benched again with two groupings per step.
+const GROUPED: &[(&str, &str)] = &[
+    ("mondrian", "null"),
+    ("mondrian", "{calibrator: dtaci}"),
+    ("mvp", "null"),
+    ("mvp", "{n_buckets: 200}"),
 ];
 
 fn main() {
@@ -54,41 +64,83 @@ fn main() {
             (format!("{n} {p}"), spec)
         }));
     for (label, spec) in specs {
-        let build = || CALIBRATORS.build(&spec, &ctx).expect(&label);
-        // Slow calibrators (e.g. spci) run on a prefix sized to take about a second.
-        let probe = {
-            let mut c = build();
-            let mut q = Vec::new();
-            c.run(val, &mut q);
-            c.start_test();
-            q.clear();
-            let t0 = Instant::now();
-            c.run(&scores[..1000], &mut q);
-            t0.elapsed().as_secs_f64() / 1000.0
-        };
-        let n = n.min(((1.0 / probe.max(1e-12)) as usize).max(1000));
-        let scores = &scores[..n];
-        let mut times = Vec::with_capacity(runs);
-        let mut q = Vec::with_capacity(n);
-        for _ in 0..runs.max(1) {
-            let mut c = build();
-            q.clear();
-            c.run(val, &mut q);
-            c.start_test();
-            q.clear();
-            let t0 = Instant::now();
-            c.run(scores, &mut q);
-            times.push(t0.elapsed().as_secs_f64());
-            std::hint::black_box(&q);
-        }
-        times.sort_by(f64::total_cmp);
-        let median = times[times.len() / 2];
-        println!(
-            "{:<34} {:>12} {:>14.3e} {:>12.2}",
-            label,
-            n,
-            n as f64 / median,
-            median * 1e9 / n as f64
-        );
+        bench(&label, &spec, &ctx, val, &scores, None, runs);
     }
+    // Group ids of step t: (t·7 mod 5, 5 + t·3 mod 3 shuffled by the score's bits).
+    let ids: Vec<u32> = scores
+        .iter()
+        .enumerate()
+        .flat_map(|(t, s)| {
+            let h = s.to_bits() >> 20;
+            [(h % 5) as u32, 5 + ((h / 5 + t as u64) % 3) as u32]
+        })
+        .collect();
+    for &(n, p) in GROUPED {
+        let spec = PluginSpec {
+            name: n.into(),
+            params: serde_yaml::from_str(p).expect("bench options are YAML"),
+        };
+        let label = format!("{n} {p} + 2 groupings");
+        bench(&label, &spec, &ctx, val, &scores, Some(&ids), runs);
+    }
+}
+
+/// Median test-pass time of one calibrator (validation on `val` first); with `ids`,
+/// two groups per step through `run_grouped`.
+fn bench(
+    label: &str,
+    spec: &PluginSpec,
+    ctx: &BuildCtx,
+    val: &[f64],
+    scores: &[f64],
+    ids: Option<&[u32]>,
+    runs: usize,
+) {
+    let build = || CALIBRATORS.build(spec, ctx).expect(label);
+    let k = if ids.is_some() { 2 } else { 0 };
+    let groups = |from: usize, len: usize| match ids {
+        Some(ids) => GroupStream::new(&ids[from * k..(from + len) * k], k),
+        None => GroupStream::NONE,
+    };
+    let pass = |c: &mut dyn cuqds::contract::Calibrator, s: &[f64], g, q: &mut Vec<f64>| {
+        if ids.is_some() {
+            c.run_grouped(s, g, q)
+        } else {
+            c.run(s, q)
+        }
+    };
+    // The validation stream is the first 10^4 scores, the test stream starts there too
+    // (as before), so its groups are the same ids.
+    let timed = |n: usize, q: &mut Vec<f64>| -> f64 {
+        let mut c = build();
+        q.clear();
+        pass(c.as_mut(), val, groups(0, val.len()), q);
+        c.start_test();
+        q.clear();
+        let t0 = Instant::now();
+        pass(c.as_mut(), &scores[..n], groups(0, n), q);
+        t0.elapsed().as_secs_f64()
+    };
+    let mut q = Vec::new();
+    // Slow calibrators (e.g. spci) run on a prefix sized to take about a second.
+    let probe = timed(1000, &mut q) / 1000.0;
+    let n = scores
+        .len()
+        .min(((1.0 / probe.max(1e-12)) as usize).max(1000));
+    let mut times: Vec<f64> = (0..runs.max(1))
+        .map(|_| {
+            let t = timed(n, &mut q);
+            std::hint::black_box(&q);
+            t
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    println!(
+        "{:<34} {:>12} {:>14.3e} {:>12.2}",
+        label,
+        n,
+        n as f64 / median,
+        median * 1e9 / n as f64
+    );
 }

@@ -440,3 +440,66 @@ proptest! {
         }
     }
 }
+
+/// 8. Group-conditional coverage (issue 19, item 2). Three groups of equal share whose
+/// exponential scores have scales 1, 3 and 9: a marginal threshold over-covers the
+/// first and under-covers the last. After 10^5 test steps (2000 validation steps)
+/// `mondrian` (one quantile tracker per group) and `mvp` (multivalid, groups passed
+/// per step) bring every group within 0.02 of 1 − alpha; the control shows the
+/// marginal `quantile_tracker` on the same stream misses a group by more than 0.1, so
+/// the check can fail. Returns per group (coverage) for `name {params}`.
+fn group_coverage(name: &str, params: &str, seed: u64) -> Vec<f64> {
+    use cuqds::contract::GroupStream;
+    const SCALES: [f64; 3] = [1.0, 3.0, 9.0];
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut draw = |n: usize| -> (Vec<f64>, Vec<u32>) {
+        (0..n)
+            .map(|_| {
+                let g = rng.random_range(0..3u32);
+                let u: f64 = rng.random();
+                (-(1.0 - u).ln() * SCALES[g as usize], g)
+            })
+            .unzip()
+    };
+    let (val, val_g) = draw(2000);
+    let (test, test_g) = draw(100_000);
+    let mut c = build(name, params, 0.1);
+    let mut q = Vec::new();
+    c.run_grouped(&val, GroupStream::new(&val_g, 1), &mut q);
+    c.start_test();
+    q.clear();
+    c.run_grouped(&test, GroupStream::new(&test_g, 1), &mut q);
+    let mut hits = [0usize; 3];
+    let mut count = [0usize; 3];
+    for ((&s, &q), &g) in test.iter().zip(&q).zip(&test_g) {
+        count[g as usize] += 1;
+        hits[g as usize] += !is_miss(s, q) as usize;
+    }
+    (0..3).map(|g| hits[g] as f64 / count[g] as f64).collect()
+}
+
+#[test]
+fn p8_group_conditional_coverage() {
+    for seed in [1u64, 2] {
+        for (name, params) in [
+            ("mondrian", "null"),
+            (
+                "mondrian",
+                "{calibrator: {name: quantile_tracker, params: {step_window: exclusive}}}",
+            ),
+            ("mvp", "null"),
+        ] {
+            let cov = group_coverage(name, params, seed);
+            for (g, c) in cov.iter().enumerate() {
+                assert!(
+                    (c - 0.9).abs() <= 0.02,
+                    "{name} {params} (seed {seed}): group {g} covers {c:.4} ({cov:?})"
+                );
+            }
+        }
+        // The control: the marginal rule ignores the groups.
+        let cov = group_coverage("quantile_tracker", "null", seed);
+        let worst = cov.iter().map(|c| (c - 0.9).abs()).fold(0.0, f64::max);
+        assert!(worst > 0.1, "quantile_tracker (seed {seed}): {cov:?}");
+    }
+}

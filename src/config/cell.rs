@@ -75,6 +75,10 @@ pub struct CellConfig {
     pub train: TrainConfig,
     pub metrics: MetricsConfig,
     pub output: OutputConfig,
+    /// Groupings whose memberships the calibrator receives (SPEC §6 "Groups"); none
+    /// by default, and then not serialised, so existing records stay byte-identical.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub groups: Vec<super::groups::Grouping>,
 }
 
 impl CellConfig {
@@ -144,6 +148,7 @@ pub(super) fn check_cell(
     let train: TrainConfig = section(doc, "train", &mut problems);
     let metrics: MetricsConfig = section(doc, "metrics", &mut problems);
     let output: OutputConfig = section(doc, "output", &mut problems);
+    let groups = super::groups::parse(doc, &mut problems);
     for ((key, _, check), spec) in table.iter().zip(&specs) {
         if let (Some(check), Some(spec)) = (check, spec) {
             let ctx = BuildCtx {
@@ -186,6 +191,7 @@ pub(super) fn check_cell(
                 train,
                 metrics,
                 output,
+                groups,
             })
         }
         _ => Err(problems),

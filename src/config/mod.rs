@@ -16,6 +16,7 @@
 //! one training are [`Experiment::groups`].
 mod built;
 mod cell;
+pub mod groups;
 mod matrix;
 mod tables;
 mod train;
@@ -133,6 +134,7 @@ const TOP_KEYS: &[&str] = &[
     "train",
     "metrics",
     "output",
+    "groups",
     "tables",
     "matrix",
     // The old name of `region` (read as `region`; `validate` says so).

@@ -37,6 +37,7 @@ pub const PRESETS: &[&str] = &[
     "cp_vs_pcontrol",
     "uq_quality",
     "regions",
+    "conditional",
 ];
 
 fn accuracy_metrics() -> Vec<String> {
@@ -136,9 +137,32 @@ pub fn preset(name: &str) -> Option<Pivot> {
                 .collect(),
             filter,
         },
+        "conditional" => Pivot {
+            title: "Group-conditional coverage — CR per group (group_cr_<grouping>_<bin>) \
+                    and the worst |CR − (1 − alpha)| per grouping (group_gap_<grouping>)"
+                .into(),
+            rows: strs(&["estimator", "calibrator"]),
+            cols: Vec::new(),
+            metrics: conditional_metrics(),
+            filter,
+        },
         _ => return None,
     };
     Some(p)
+}
+
+/// The `conditional` preset's metrics (`pipeline::calibrate::group_metrics`; those no
+/// cell has are dropped): `cr`, `ssc_gap_speed`, the gap of each grouping, then the
+/// coverage of each of up to 10 groups per grouping.
+fn conditional_metrics() -> Vec<String> {
+    let by = ["speed", "sigma", "heading", "scene"];
+    let mut m = strs(&[names::CR, names::SSC_GAP_SPEED]);
+    m.extend(by.iter().map(|b| format!("group_gap_{b}")));
+    m.extend(
+        by.iter()
+            .flat_map(|b| (0..10).map(move |k| format!("group_cr_{b}_{k}"))),
+    );
+    m
 }
 
 /// The title of the `uq_quality` table (it says how to read the skill column).

@@ -3,7 +3,7 @@
 //! validation stream once per group, its scores cached), the calibration,
 //! uncertainty-quality and region metrics (SPEC §7, [`metrics::uq`],
 //! [`metrics::region`]), and the hand-over to the [`CellSink`].
-use super::calibrate::{calibrate, Calibration};
+use super::calibrate::{calibrate_grouped, group_metrics, groups, Calibration};
 use super::infer::Inference;
 use super::{CellSink, GroupCtx};
 use crate::config::Cell;
@@ -101,7 +101,18 @@ fn record_cell(
         })?;
         let scored = &shared.scores[si];
         let ts = &scored.test;
-        let q = calibrate(&c.calibrator.name, cal.as_mut(), &scored.val, ts)?;
+        // Groups (SPEC §6) from inputs and sigma only; none configured: `calibrate`.
+        let groups = match (&c.groups[..], &inf.val.sigma) {
+            ([], _) | (_, None) => None,
+            (specs, Some(sv)) => Some(groups(specs, (inf.val.data, sv), (inf.test.data, sigma))),
+        };
+        let q = calibrate_grouped(
+            &c.calibrator.name,
+            cal.as_mut(),
+            &scored.val,
+            ts,
+            groups.as_ref(),
+        )?;
         m.extend(metrics::calibration_metrics(&metrics::CalibrationInput {
             alpha: c.alpha,
             scores: ts,
@@ -128,6 +139,9 @@ fn record_cell(
         m.extend(metrics::region::horizon_metrics(&per, c.alpha));
         per_horizon = Some(per);
         m.extend(retention);
+        if let Some(g) = &groups {
+            m.extend(group_metrics(g, c.alpha, ts, &q.thresholds));
+        }
         strata = Some(st);
         let (data, preds) = (inf.test.data, &inf.test.preds);
         gallery = Some(super::gallery::gallery(

@@ -7,7 +7,11 @@
 //!   q·sigma, else q itself (score units);
 //! * `split` (optional, `val` / `validation` or `test`): which stream a row belongs to;
 //!   without it the first `--val N` rows (or the first ⌊F·n⌋ rows for
-//!   `--val-fraction F`) are the validation stream and the rest the test stream.
+//!   `--val-fraction F`) are the validation stream and the rest the test stream;
+//! * `group_<name>` (optional, any number, text or integer labels): a grouping (SPEC §6
+//!   "Groups") — each distinct label is a group, in order of first appearance; the
+//!   group-conditional calibrators (`mondrian`, `mvp`) read them, the others ignore
+//!   them. Labels must come from a step's inputs, never its outcome.
 //!
 //! Each calibrator runs over the validation stream, then `start_test`, then the test
 //! stream (reading q_{t-1} before observing s_t), exactly as in the pipeline. Output
@@ -21,7 +25,7 @@ use crate::metrics::{self, names, Metrics};
 use crate::output::records::{self, SummaryEntry};
 use crate::output::tabular::Table;
 use crate::output::{writer::Summary, Column, RunWriter};
-use crate::pipeline::calibrate::calibrate as run_calibrator;
+use crate::pipeline::calibrate::{calibrate_grouped, group_metrics, Groups};
 use crate::report::cells as tables;
 use cuqds_contract::{is_miss, BuildCtx, PluginError, PluginSpec, Problems};
 use cuqds_plugins::CALIBRATORS;
@@ -61,6 +65,8 @@ pub struct ScoreTable {
     pub sigma: Option<Vec<f64>>,
     /// true = validation row.
     pub is_val: Option<Vec<bool>>,
+    /// `group_<name>` columns: (name, the group id of each row).
+    pub groups: Vec<(String, Vec<u32>)>,
 }
 
 /// The two streams.
@@ -69,6 +75,8 @@ pub struct Streams {
     pub val: Vec<f64>,
     pub test: Vec<f64>,
     pub test_sigma: Option<Vec<f64>>,
+    /// The memberships of the `group_<name>` columns (none: `per_step` 0).
+    pub groups: Groups,
 }
 
 /// What one calibrator produced on the test stream.
@@ -131,7 +139,35 @@ fn scores_of(t: &Table) -> Result<ScoreTable> {
         score,
         sigma,
         is_val,
+        groups: group_columns(t)?,
     })
+}
+
+/// The `group_<name>` columns: each distinct label a group id, by first appearance.
+fn group_columns(t: &Table) -> Result<Vec<(String, Vec<u32>)>> {
+    let cols = t
+        .names()
+        .iter()
+        .filter_map(|c| c.strip_prefix("group_").map(|n| (c, n)));
+    let mut out = Vec::new();
+    for (col, name) in cols.filter(|(_, n)| !n.is_empty()) {
+        let mut labels: Vec<String> = Vec::new();
+        let mut ids = Vec::with_capacity(t.len());
+        for (i, v) in t.required_texts(col)?.into_iter().enumerate() {
+            if v.trim().is_empty() {
+                return Err(bad(t, i, col, "a group label is missing"));
+            }
+            match labels.iter().position(|l| *l == v) {
+                Some(k) => ids.push(k as u32),
+                None => {
+                    labels.push(v);
+                    ids.push(labels.len() as u32 - 1);
+                }
+            }
+        }
+        out.push((name.to_string(), ids));
+    }
+    Ok(out)
 }
 
 /// Split rows into the validation and test streams.
@@ -173,6 +209,7 @@ pub fn split_streams(path: &Path, t: &ScoreTable, val: Option<ValSplit>) -> Resu
         test_sigma: t.sigma.as_ref().map(|_| Vec::new()),
         ..Streams::default()
     };
+    s.groups = split_groups(t, &is_val);
     for i in 0..n {
         if is_val[i] {
             s.val.push(t.score[i]);
@@ -192,6 +229,38 @@ pub fn split_streams(path: &Path, t: &ScoreTable, val: Option<ValSplit>) -> Resu
         return Err(e.into());
     }
     Ok(s)
+}
+
+/// The group columns as [`Groups`] of the two streams (ids global over the columns).
+fn split_groups(t: &ScoreTable, is_val: &[bool]) -> Groups {
+    let k = t.groups.len();
+    let mut g = Groups {
+        per_step: k,
+        val: Vec::new(),
+        test: Vec::new(),
+        groupings: Vec::new(),
+    };
+    let mut first = 0u32;
+    let mut offsets = Vec::with_capacity(k);
+    for (name, ids) in &t.groups {
+        let n = ids.iter().max().map_or(0, |m| m + 1);
+        g.groupings.push((name.clone(), first, n));
+        offsets.push(first);
+        first += n;
+    }
+    for (i, &v) in is_val.iter().enumerate() {
+        let row = t
+            .groups
+            .iter()
+            .zip(&offsets)
+            .map(|((_, ids), o)| o + ids[i]);
+        if v {
+            g.val.extend(row);
+        } else {
+            g.test.extend(row);
+        }
+    }
+    g
 }
 
 /// Parse a calibrator specification: a bare registry name or a YAML mapping.
@@ -233,7 +302,7 @@ pub fn run_calibrators(
     }
     let mut out = Vec::new();
     for (i, (spec, mut cal)) in built.into_iter().enumerate() {
-        let c = run_calibrator(&spec.name, cal.as_mut(), &s.val, &s.test)?;
+        let c = calibrate_grouped(&spec.name, cal.as_mut(), &s.val, &s.test, Some(&s.groups))?;
         let q = c.thresholds;
         let mut m = metrics::coverage_metrics(alpha, &s.test, &q, change_points);
         let sigma = |t: usize| s.test_sigma.as_ref().map_or(1.0, |v| v[t]);
@@ -245,6 +314,9 @@ pub fn run_calibrators(
             names::INTERVAL_SCORE,
             metrics::uq::interval_score(alpha, &s.test, &q, sigma),
         );
+        if s.groups.per_step > 0 {
+            m.extend(group_metrics(&s.groups, alpha, &s.test, &q));
+        }
         out.push(CalibratorResult {
             dir_name: format!("{:02}-{}", i, spec.name),
             label: spec_label(spec),
@@ -401,6 +473,46 @@ mod tests {
         Path::new("in.csv")
     }
 
+    /// `group_<name>` columns become groupings: the marginal calibrators ignore them,
+    /// `mondrian` calibrates each group, and the group metrics are reported.
+    #[test]
+    fn group_columns_reach_the_calibrators() {
+        let mut csv = String::from("score,group_speed,split\n");
+        for t in 0..6000 {
+            let (g, scale) = if t % 2 == 0 {
+                ("slow", 1.0)
+            } else {
+                ("fast", 5.0)
+            };
+            let u = ((t * 7919) % 1000) as f64 / 1000.0 + 0.0005;
+            let split = if t < 2000 { "val" } else { "test" };
+            csv += &format!("{},{g},{split}\n", -(1.0 - u).ln() * scale);
+        }
+        let t = parse_csv(p(), &csv).unwrap();
+        assert_eq!(t.groups.len(), 1);
+        assert_eq!(&t.groups[0].1[..4], &[0, 1, 0, 1]);
+        let s = split_streams(p(), &t, None).unwrap();
+        assert_eq!((s.groups.per_step, s.groups.test.len()), (1, 4000));
+        let specs = [
+            PluginSpec::named("quantile_tracker"),
+            PluginSpec::named("mondrian"),
+        ];
+        let r = run_calibrators(&specs, &s, 0.1, 0, &[]).unwrap();
+        let gap = |i: usize| r[i].metrics.get("group_gap_speed").unwrap();
+        assert!(gap(0) > 0.05 && gap(1) < 0.02, "{} {}", gap(0), gap(1));
+        let mut plain = s.clone();
+        plain.groups = Groups::default();
+        let r0 = run_calibrators(&specs[..1], &plain, 0.1, 0, &[]).unwrap();
+        assert_eq!(r0[0].thresholds, r[0].thresholds);
+        let e = parse_csv(p(), "score,group_x\n1,a\n2,\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("column `group_x`") && e.contains("missing"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn csv_with_split_and_sigma() {
         let t = parse_csv(
@@ -466,6 +578,7 @@ mod tests {
             val: vec![1.0],
             test: vec![0.5, 3.0],
             test_sigma: Some(vec![2.0, 1.0]),
+            ..Streams::default()
         };
         let run = |s: &Streams| {
             let r = run_calibrators(&[PluginSpec::named("none")], s, 0.5, 0, &[]).unwrap();
