@@ -364,6 +364,11 @@ impl FaciS {
             let v: Vec<f64> = a.iter().chain(b).copied().collect();
             super::online_conformal::np_sum(&v) * (i / v.len() as f64)
         };
+        // All recent losses 0 (zero scores met by radii at 0: a category of standing
+        // agents predicted exactly) makes eta infinite and eta · 0 NaN (the
+        // reference's too). A floor of 1e-300 keeps eta finite (≈ 3e150): the limit,
+        // all weight to the experts of least loss. Any sum above it is unchanged.
+        let sum = sum.max(1e-300);
         ((((self.gammas.len() * self.interval) as f64).ln() + 2.0) / sum).sqrt()
     }
 
@@ -636,6 +641,27 @@ mod tests {
             update(s, &mut s_hats, &mut log_w, &mut prev_loss_sq);
         }
         out
+    }
+
+    #[test]
+    fn radius_space_survives_zero_scores() {
+        // A category of standing agents predicted exactly: zero scores, D = 0.
+        let spec = cuqds_contract::PluginSpec {
+            name: "dtaci".into(),
+            params: serde_yaml::from_str("{space: radius}").unwrap(),
+        };
+        let ctx = cuqds_contract::BuildCtx::standalone("calibrator");
+        let mut c = crate::calibrators::CALIBRATORS.build(&spec, &ctx).unwrap();
+        let mut q = Vec::new();
+        c.run(&[0.0; 50], &mut q);
+        c.start_test();
+        q.clear();
+        // Zeros met by radii at 0 (every loss 0), then misses.
+        let test: Vec<f64> = (0..300)
+            .map(|t| if t > 200 && t % 7 == 0 { 1.5 } else { 0.0 })
+            .collect();
+        c.run(&test, &mut q);
+        assert!(q.iter().all(|q| q.is_finite()), "{q:?}");
     }
 
     #[test]
