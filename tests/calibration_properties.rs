@@ -490,6 +490,7 @@ fn p8_group_conditional_coverage() {
             ("mvp", "null"),
         ] {
             let cov = group_coverage(name, params, seed);
+            eprintln!("{name} {params} (seed {seed}): per-group coverage {cov:.4?}");
             for (g, c) in cov.iter().enumerate() {
                 assert!(
                     (c - 0.9).abs() <= 0.02,
@@ -499,6 +500,7 @@ fn p8_group_conditional_coverage() {
         }
         // The control: the marginal rule ignores the groups.
         let cov = group_coverage("quantile_tracker", "null", seed);
+        eprintln!("quantile_tracker (seed {seed}): per-group coverage {cov:.4?}");
         let worst = cov.iter().map(|c| (c - 0.9).abs()).fold(0.0, f64::max);
         assert!(worst > 0.1, "quantile_tracker (seed {seed}): {cov:?}");
     }
