@@ -441,13 +441,13 @@ proptest! {
     }
 }
 
-/// 8. Group-conditional coverage (issue 19, item 2). Three groups of equal share whose
-/// exponential scores have scales 1, 3 and 9: a marginal threshold over-covers the
-/// first and under-covers the last. After 10^5 test steps (2000 validation steps)
-/// `mondrian` (one quantile tracker per group) and `mvp` (multivalid, groups passed
-/// per step) bring every group within 0.02 of 1 − alpha; the control shows the
-/// marginal `quantile_tracker` on the same stream misses a group by more than 0.1, so
-/// the check can fail. Returns per group (coverage) for `name {params}`.
+/// Property 8, group-conditional coverage (issue 19, item 2): three groups of equal
+/// share whose exponential scores have scales 1, 3 and 9, so that a marginal threshold
+/// over-covers the first and under-covers the last. After 10^5 test steps (2000
+/// validation steps) `mondrian` (one quantile tracker per group) and `mvp`
+/// (multivalid, groups passed per step) bring every group within 0.02 of 1 − alpha;
+/// the control shows that the marginal `quantile_tracker` on the same stream misses a
+/// group by more than 0.1, so the check can fail. Returns the coverage per group.
 fn group_coverage(name: &str, params: &str, seed: u64) -> Vec<f64> {
     use cuqds::contract::GroupStream;
     const SCALES: [f64; 3] = [1.0, 3.0, 9.0];

@@ -143,7 +143,7 @@ pub struct GroupStream<'a> {
 impl<'a> GroupStream<'a> {
     /// `ids.len()` must be a multiple of `per_step` (a `per_step` of 0 takes no ids).
     pub fn new(ids: &'a [u32], per_step: usize) -> Self {
-        debug_assert!(per_step == 0 && ids.is_empty() || ids.len() % per_step.max(1) == 0);
+        debug_assert!(per_step == 0 && ids.is_empty() || ids.len().is_multiple_of(per_step.max(1)));
         Self { ids, per_step }
     }
     /// No groups at all.
