@@ -83,6 +83,92 @@ fn main() {
         let label = format!("{n} {p} + 2 groupings");
         bench(&label, &spec, &ctx, val, &scores, Some(&ids), runs);
     }
+    reference_side_by_side(&scores, &ctx);
+}
+
+/// ECI and NExCP against their reference Python loops (`calibrators_reference.py`),
+/// timed in this run on the same scores (the first `CUQDS_BENCH_REF_STEPS`, default
+/// 2·10^5, as one stream). Needs `CUQDS_ECI_REPO` (creator-xi/Error-quantified-
+/// Conformal-Inference) and `CUQDS_ONLINE_CONFORMAL_REPO` (salesforce/online_conformal)
+/// checkouts and a Python with numpy (`CUQDS_BENCH_PYTHON`, default `python3`).
+fn reference_side_by_side(scores: &[f64], ctx: &BuildCtx) {
+    let env = |k: &str| std::env::var(k).ok();
+    let (Some(eci_repo), Some(oc_repo)) =
+        (env("CUQDS_ECI_REPO"), env("CUQDS_ONLINE_CONFORMAL_REPO"))
+    else {
+        println!("reference loops: skipped (set CUQDS_ECI_REPO and CUQDS_ONLINE_CONFORMAL_REPO)");
+        return;
+    };
+    let n: usize = env("CUQDS_BENCH_REF_STEPS")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(200_000);
+    let stream = &scores[..n.min(scores.len())];
+    let dir = std::env::temp_dir().join(format!("cuqds-bench-ref-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let bytes: Vec<u8> = stream.iter().flat_map(|s| s.to_le_bytes()).collect();
+    std::fs::write(dir.join("scores.f64"), bytes).expect("write the stream");
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/benches/calibrators_reference.py"
+    );
+    let python = env("CUQDS_BENCH_PYTHON").unwrap_or_else(|| "python3".into());
+    let out = std::process::Command::new(&python)
+        .args([
+            script,
+            &dir.join("scores.f64").to_string_lossy(),
+            &dir.to_string_lossy(),
+        ])
+        .args([&eci_repo, &oc_repo])
+        .output();
+    let out = match out {
+        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).into_owned(),
+        Ok(o) => {
+            println!(
+                "reference loops: failed: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            return;
+        }
+        Err(e) => return println!("reference loops: cannot run {python}: {e}"),
+    };
+    println!("\nside by side (one stream, no validation):");
+    for line in out.lines() {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let [name, steps, secs] = f[..] else { continue };
+        let (steps, secs): (usize, f64) = (steps.parse().unwrap(), secs.parse().unwrap());
+        let mut c = CALIBRATORS
+            .build(&PluginSpec::named(name), ctx)
+            .expect(name);
+        let mut q = Vec::with_capacity(stream.len());
+        c.start_test();
+        let t0 = Instant::now();
+        c.run(stream, &mut q);
+        let ours = t0.elapsed().as_secs_f64() / stream.len() as f64;
+        let raw = std::fs::read(dir.join(format!("{name}.f64"))).expect("reference output");
+        let reference: Vec<f64> = raw
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        let equal = reference
+            .iter()
+            .zip(&q)
+            .filter(|(a, b)| a.to_bits() == b.to_bits())
+            .count();
+        let worst = reference
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        let theirs = secs / steps as f64;
+        println!(
+            "{name:<8} ours {:>10.1} ns/step ({} steps)  reference {:>10.1} ns/step ({steps} steps)  {:>8.0}x  thresholds bit-equal {equal}/{steps}, max |diff| {worst:.2e}",
+            ours * 1e9,
+            stream.len(),
+            theirs * 1e9,
+            theirs / ours
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Median test-pass time of one calibrator (validation on `val` first); with `ids`,
