@@ -20,7 +20,7 @@ fn bad_configs_give_exact_messages() {
     let cases: Vec<(String, String)> = vec![
         (
             format!("{OK_BASE}modle: {{name: constant_velocity}}\n"),
-            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, region, calibrator, train, metrics, output, tables, matrix, score (did you mean `model`?)".into(),
+            "modle: unknown key `modle`; known: name, seed, alpha, dataset, model, estimator, region, calibrator, train, metrics, output, groups, tables, matrix, score (did you mean `model`?)".into(),
         ),
         (
             format!("{OK_BASE}calibrator: {{name: p_contrl}}\n"),
