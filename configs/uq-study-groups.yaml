@@ -40,6 +40,9 @@ matrix:
     - {name: mondrian, params: {calibrator: saocp}}
     - mvp
     - {name: mvp, params: {n_buckets: 200}}
+    # The reference's time-series notebook runs without the count normalisation.
+    - {name: mvp, params: {normalize_by_counts: false}}
+    - {name: mvp, params: {normalize_by_counts: false, bound_factor: 3.0}}
 tables:
   - {rows: [calibrator], metrics: [cr, ssc_gap_speed, group_gap_speed, interval_score, lce_100], title: "Group-conditional calibration on the uq-study stream (mean ± std over seeds 7, 8, 9)"}
   - {preset: conditional}
