@@ -56,6 +56,8 @@ matrix:
     - {name: mondrian, params: {calibrator: saocp}}
     - {name: mvp}
     - {name: mvp, params: {n_buckets: 200}}
+    - {name: mvp, params: {normalize_by_counts: false}}
+    - {name: mvp, params: {normalize_by_counts: false, bound_factor: 3.0}}
 tables:
   - rows: [calibrator]
     cols: [dataset.params.scene]
