@@ -8,7 +8,7 @@
 # every calibrator; those that ignore groups give exactly their marginal results.
 # The bar (docs/calibrate.md, "The ETH/UCY league"): CR within 0.01 of 0.9,
 # LCE_100 <= 0.10 and <= 1 % infinite intervals, on all five scenes.
-# About 30 s on 2 cores (spci is most of it).
+# About 45 s on 2 shared cores (spci is most of it).
 name: eth-ucy-league
 seed: 7
 alpha: 0.1
