@@ -64,3 +64,4 @@ tables:
     metrics: [cr, lce_100, infinite_share, interval_score]
     title: "ETH/UCY league: CR / LCE_100 / infinite share / interval score"
   - {preset: conditional}
+  - {preset: bar}

@@ -150,6 +150,51 @@ pub mod names {
 }
 use names as n;
 
+/// The bar an online calibrator must meet on a test stream to be of use to a planner
+/// (issue 19): coverage within [`CR_TOLERANCE`](bar::CR_TOLERANCE) of 1 − alpha, local
+/// coverage error over 100 steps at most [`LCE_100_MAX`](bar::LCE_100_MAX), and at most
+/// [`INFINITE_SHARE_MAX`](bar::INFINITE_SHARE_MAX) of the intervals infinite. The
+/// league table's `bar` column and the `bar` table preset read it; it is not a metric
+/// of `summary.json` (it is a judgement on three of them).
+pub mod bar {
+    use super::{names, Metrics};
+
+    /// |CR − (1 − alpha)| (the `coverage_gap` metric) at most this.
+    pub const CR_TOLERANCE: f64 = 0.01;
+    /// `lce_100` at most this.
+    pub const LCE_100_MAX: f64 = 0.10;
+    /// `infinite_share` at most this (1 %).
+    pub const INFINITE_SHARE_MAX: f64 = 0.01;
+    /// Slack of each comparison. The three metrics are ratios of counts, and the gaps
+    /// are computed in floating point: 89 covered steps of 100 give a gap of
+    /// |0.89 − 0.9| = 0.010000000000000009. A value at the bar that rounding puts just
+    /// above it still meets it. With alpha in hundredths and fewer than 10^7 test
+    /// steps, a gap k/n − (1 − alpha) that is not exactly at the bar is at least
+    /// 1/(100 n) > slack away from it, so the slack admits nothing else.
+    pub const SLACK: f64 = 1e-9;
+
+    /// Whether a cell's metrics meet the bar; `None` when one of the three is missing
+    /// (an uncalibrated cell, or a test stream shorter than 100 steps: no `lce_100`).
+    pub fn meets(m: &Metrics) -> Option<bool> {
+        let gap = m.get(names::COVERAGE_GAP)?;
+        let lce = m.get(names::LCE_100)?;
+        let inf = m.get(names::INFINITE_SHARE)?;
+        Some(
+            gap <= CR_TOLERANCE + SLACK
+                && lce <= LCE_100_MAX + SLACK
+                && inf <= INFINITE_SHARE_MAX + SLACK,
+        )
+    }
+
+    /// The bar in words, from the constants (titles and notes of the tables).
+    pub fn text() -> String {
+        format!(
+            "CR within {CR_TOLERANCE} of 1 − alpha, LCE_100 ≤ {LCE_100_MAX:.2}, infinite share ≤ \
+             {INFINITE_SHARE_MAX}"
+        )
+    }
+}
+
 /// Which way a metric is better — the one table that `cuqds check --fail-on worse`
 /// (and any ranking) reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -545,6 +590,36 @@ pub fn width_metrics(thresholds: &[f64], half_widths: impl Iterator<Item = f64>)
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn bar_cell(gap: f64, lce: Option<f64>, inf: f64) -> Metrics {
+        let mut m = Metrics::default();
+        m.push(n::CR, Some(0.9 - gap));
+        m.push(n::COVERAGE_GAP, Some(gap));
+        m.push(n::LCE_100, lce);
+        m.push(n::INFINITE_SHARE, Some(inf));
+        m
+    }
+
+    #[test]
+    fn the_bar_needs_all_three() {
+        // At the bar, as the stream's own arithmetic computes it, is in.
+        let gap = (89.0f64 / 100.0 - 0.9).abs();
+        assert!(gap > bar::CR_TOLERANCE, "the case the slack exists for");
+        assert_eq!(bar::meets(&bar_cell(gap, Some(0.1), 0.01)), Some(true));
+        assert_eq!(bar::meets(&bar_cell(0.0, Some(0.05), 0.0)), Some(true));
+        // Missing any one of the three is out.
+        assert_eq!(bar::meets(&bar_cell(0.011, Some(0.05), 0.0)), Some(false));
+        assert_eq!(bar::meets(&bar_cell(0.0, Some(0.11), 0.0)), Some(false));
+        assert_eq!(bar::meets(&bar_cell(0.0, Some(0.05), 0.011)), Some(false));
+        assert_eq!(
+            bar::meets(&bar_cell(0.0, Some(0.05), 1.0 / 90.0)),
+            Some(false)
+        );
+        // Too short for LCE_100, or uncalibrated: not judged.
+        assert_eq!(bar::meets(&bar_cell(0.0, None, 0.0)), None);
+        assert_eq!(bar::meets(&Metrics::default()), None);
+        assert!(bar::text().contains("LCE_100 ≤ 0.10"), "{}", bar::text());
+    }
 
     fn preds(modes: Vec<Vec<[f64; 2]>>, probs: Vec<f64>) -> Predictions {
         let j = modes[0].len();

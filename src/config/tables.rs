@@ -132,6 +132,7 @@ pub const PRESETS: &[&str] = &[
     "regions",
     "leaderboard",
     "conditional",
+    "bar",
 ];
 
 fn accuracy_metrics() -> Vec<String> {
@@ -247,6 +248,14 @@ pub fn preset(name: &str) -> Option<Pivot> {
             cols: Vec::new(),
             metrics: conditional_metrics(),
             filter,
+        },
+        // Evaluated by `report::cells::bar_table` (its entries are marks, its rows and
+        // columns follow the run's axes); this form names its metrics.
+        "bar" => Pivot {
+            title: "The bar (issue 19)".into(),
+            rows: strs(&["calibrator"]),
+            metrics: strs(&[names::CR, names::LCE_100, names::INFINITE_SHARE]),
+            ..Pivot::default()
         },
         _ => return None,
     };

@@ -4,7 +4,7 @@ use super::leaderboard::{leaderboard, Leaderboard};
 use super::{csv_number, fmt_metric, markdown_table, pivot, uq_quality, Rendered, Skills};
 use super::{where_text, SummaryRow, Table};
 use crate::config::{preset, Experiment, LeaderboardSpec, TableSpec, NAMED_BY};
-use crate::metrics::{names, Metrics};
+use crate::metrics::{bar, names, Metrics};
 use crate::pipeline::CellResult;
 
 /// One row per cell: its axis values, then the chosen metrics (missing columns dropped).
@@ -91,6 +91,9 @@ pub fn extra_tables(exp: &Experiment, rows: &[SummaryRow], skills: &Skills) -> V
         .filter_map(|t| match t {
             TableSpec::Preset { preset: name } if name == "uq_quality" => {
                 uq_quality(rows, skills).map(Rendered::Table)
+            }
+            TableSpec::Preset { preset: name } if name == "bar" => {
+                bar_table(rows).map(Rendered::Table)
             }
             TableSpec::Preset { preset: name } if name == "leaderboard" => {
                 board(&LeaderboardSpec::default())
@@ -273,20 +276,164 @@ pub fn league_table(exp: &Experiment, results: &[CellResult]) -> Option<Section>
     let note = format!(
         "LCE_w: worst |coverage of w consecutive steps − (1 − alpha)|; recovery: mean steps, \
          after the first {w}-step window past each known change point, until the trailing \
-         {w}-step miss rate is ≤ alpha + {tol} (– without change points).\n\n",
+         {w}-step miss rate is ≤ alpha + {tol} (– without change points); bar: ✓ where {bar}.\n\n",
         w = crate::metrics::RECOVERY_WINDOW,
-        tol = crate::metrics::RECOVERY_TOLERANCE
+        tol = crate::metrics::RECOVERY_TOLERANCE,
+        bar = bar::text(),
     );
+    let mut table = cell_table(
+        "Calibrator league table (test stream)",
+        &exp.axes,
+        &rows,
+        names::LEAGUE_TABLE,
+    );
+    let marks: Vec<Option<bool>> = results.iter().map(|r| bar::meets(&r.metrics)).collect();
+    add_bar_column(&mut table, &marks);
     Some(Section {
         stem: "league",
         note,
-        table: cell_table(
-            "Calibrator league table (test stream)",
-            &exp.axes,
-            &rows,
-            names::LEAGUE_TABLE,
-        ),
+        table,
     })
+}
+
+/// The text of a bar mark: ✓ where met, blank where missed, – where not judged.
+fn mark(m: Option<bool>) -> &'static str {
+    match m {
+        Some(true) => "✓",
+        Some(false) => "",
+        None => "–",
+    }
+}
+
+/// A bar mark in a CSV: `true`, `false`, empty where not judged.
+fn csv_mark(m: Option<bool>) -> String {
+    m.map(|b| b.to_string()).unwrap_or_default()
+}
+
+/// Appends the `bar` column ([`bar::meets`] of each row, in row order) to a per-cell
+/// table: ✓ / blank in the text, `true` / `false` in the CSV.
+fn add_bar_column(t: &mut Table, marks: &[Option<bool>]) {
+    t.header.push("bar".into());
+    for (row, &m) in t.rows.iter_mut().zip(marks) {
+        row.push(mark(m).into());
+    }
+    if let Some((header, lines)) = &mut t.data {
+        header.push("bar".into());
+        for (line, &m) in lines.iter_mut().zip(marks) {
+            line.push(csv_mark(m));
+        }
+    }
+}
+
+/// The `bar` preset: one row per calibrator (with the other plugin axes that vary),
+/// one column per combination of the remaining axes that vary (the ETH/UCY league:
+/// the scenes), each entry CR / LCE_100 / infinite share with ✓ where the cell meets
+/// [`bar`], and a last column saying whether the row meets it everywhere (`yes
+/// (5/5)`). Cells without a CR are left out. The CSV has one line per cell: its
+/// axes, the three metrics and the mark.
+pub fn bar_table(rows: &[SummaryRow]) -> Option<Table> {
+    let kept: Vec<&SummaryRow> = rows
+        .iter()
+        .filter(|r| r.metrics.get(names::CR).is_some())
+        .collect();
+    let (row_axes, col_axes) = bar_axes(&kept)?;
+    let key = |r: &SummaryRow, on: &[&str]| -> Vec<String> {
+        on.iter()
+            .map(|a| r.axis(a).unwrap_or("–").to_string())
+            .collect()
+    };
+    let mut row_keys: Vec<Vec<String>> = Vec::new();
+    let mut col_keys: Vec<Vec<String>> = Vec::new();
+    for r in &kept {
+        for (k, on) in [(&mut row_keys, &row_axes), (&mut col_keys, &col_axes)] {
+            let v = key(r, on);
+            if !k.contains(&v) {
+                k.push(v);
+            }
+        }
+    }
+    let mut header: Vec<String> = row_axes.iter().map(|a| a.to_string()).collect();
+    header.extend(col_keys.iter().map(|ck| match ck.is_empty() {
+        true => BAR_METRICS.join(" / "),
+        false => ck.join(", "),
+    }));
+    header.push("bar everywhere".into());
+    let (mut body, mut data) = (Vec::new(), Vec::new());
+    for rk in &row_keys {
+        let mut line = rk.clone();
+        let mut met = 0;
+        for ck in &col_keys {
+            let found = kept
+                .iter()
+                .find(|r| key(r, &row_axes) == *rk && key(r, &col_axes) == *ck);
+            let Some(cell) = found else {
+                line.push("–".into());
+                continue;
+            };
+            let (text, csv, m) = bar_entry(&cell.metrics);
+            met += (m == Some(true)) as usize;
+            line.push(text);
+            data.push(rk.iter().chain(ck).cloned().chain(csv).collect());
+        }
+        let all = if met == col_keys.len() { "yes" } else { "no" };
+        line.push(format!("{all} ({met}/{})", col_keys.len()));
+        body.push(line);
+    }
+    let mut data_header: Vec<String> = row_axes
+        .iter()
+        .chain(&col_axes)
+        .map(|a| a.to_string())
+        .collect();
+    data_header.extend(BAR_METRICS.iter().map(|m| m.to_string()));
+    data_header.push("bar".into());
+    Some(Table {
+        title: format!(
+            "The bar — {}, ✓ where {}",
+            BAR_METRICS.join(" / "),
+            bar::text()
+        ),
+        header,
+        rows: body,
+        data: Some((data_header, data)),
+        label_cols: row_axes.len(),
+    })
+}
+
+/// The metrics the bar judges, in the order of the `bar` table's entries.
+const BAR_METRICS: [&str; 3] = [names::CR, names::LCE_100, names::INFINITE_SHARE];
+
+/// The row axes of the `bar` table (the calibrator, and the other plugin axes where
+/// they vary) and its column axes (every other axis that varies); `None` without cells.
+fn bar_axes<'a>(kept: &[&'a SummaryRow]) -> Option<(Vec<&'a str>, Vec<&'a str>)> {
+    let varies = |a: &str| {
+        let mut v = kept.iter().filter_map(|r| r.axis(a));
+        let first = v.next();
+        v.any(|x| Some(x) != first)
+    };
+    let plugin = |a: &str| NAMED_BY.contains(&a) || a == "region";
+    let axes: Vec<&'a str> = kept.first()?.axes.iter().map(|(a, _)| a.as_str()).collect();
+    let rows = axes
+        .iter()
+        .copied()
+        .filter(|a| *a == "calibrator" || (plugin(a) && varies(a)))
+        .collect();
+    let cols = axes
+        .iter()
+        .copied()
+        .filter(|a| !plugin(a) && varies(a))
+        .collect();
+    Some((rows, cols))
+}
+
+/// One entry of the `bar` table: its text (`CR / LCE_100 / infinite share ✓`), its
+/// CSV fields (the three metrics and the mark) and the mark.
+fn bar_entry(m: &Metrics) -> (String, Vec<String>, Option<bool>) {
+    let meets = bar::meets(m);
+    let vals: Vec<String> = BAR_METRICS.iter().map(|n| fmt_metric(m.get(n))).collect();
+    let text = format!("{} {}", vals.join(" / "), mark(meets));
+    let mut csv: Vec<String> = BAR_METRICS.iter().map(|n| csv_number(m.get(n))).collect();
+    csv.push(csv_mark(meets));
+    (text.trim_end().to_string(), csv, meets)
 }
 
 /// `cuqds run --dry-run`: the cells of an experiment, one row each, with the training
@@ -313,4 +460,88 @@ pub fn dry_run(exp: &Experiment) -> String {
         exp.cells.len(),
         groups.len()
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A league cell: the scene, the calibrator, and the bar's three metrics.
+    fn cell(scene: &str, cal: &str, gap: f64, lce: f64, inf: f64) -> SummaryRow {
+        SummaryRow {
+            cell: format!("{scene}-{cal}"),
+            axes: vec![
+                ("dataset.params.scene".into(), scene.into()),
+                ("calibrator".into(), cal.into()),
+                ("model".into(), "constant_velocity".into()),
+            ],
+            metrics: Metrics(vec![
+                (names::CR.into(), Some(0.9 - gap)),
+                (names::COVERAGE_GAP.into(), Some(gap)),
+                (names::LCE_100.into(), Some(lce)),
+                (names::INFINITE_SHARE.into(), Some(inf)),
+            ]),
+        }
+    }
+
+    #[test]
+    fn bar_table_marks_cells_that_meet_all_three() {
+        let rows = vec![
+            cell("eth", "good", 0.005, 0.08, 0.0),
+            cell("hotel", "good", 0.0, 0.10, 0.01),
+            cell("eth", "bad", 0.02, 0.05, 0.0),  // CR too far
+            cell("hotel", "bad", 0.0, 0.12, 0.0), // LCE_100 too large
+            cell("eth", "inf", 0.0, 0.05, 0.02),  // too many infinite intervals
+            cell("hotel", "inf", 0.001, 0.05, 0.0),
+        ];
+        let t = bar_table(&rows).unwrap();
+        assert_eq!(t.header, ["calibrator", "eth", "hotel", "bar everywhere"]);
+        assert_eq!(t.rows[0][1], "0.8950 / 0.0800 / 0.0000 ✓");
+        assert_eq!(t.rows[0][2], "0.9000 / 0.1000 / 0.0100 ✓");
+        assert_eq!(t.rows[0][3], "yes (2/2)");
+        assert_eq!(
+            t.rows[1][1..],
+            [
+                "0.8800 / 0.0500 / 0.0000",
+                "0.9000 / 0.1200 / 0.0000",
+                "no (0/2)"
+            ]
+        );
+        assert_eq!(t.rows[2][1], "0.9000 / 0.0500 / 0.0200");
+        assert!(t.rows[2][2].ends_with('✓') && t.rows[2][3] == "no (1/2)");
+        let csv = t.csv();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(
+            lines[0],
+            "calibrator,dataset.params.scene,cr,lce_100,infinite_share,bar"
+        );
+        assert_eq!(lines[1], "good,eth,0.895,0.08,0,true");
+        assert!(lines[3].ends_with(",false"), "{}", lines[3]);
+        assert!(t.latex().contains("$\\checkmark$"));
+        // Uncalibrated cells are left out; nothing calibrated, no table.
+        let mut none = cell("eth", "none", 0.0, 0.0, 0.0);
+        none.metrics = Metrics::default();
+        assert!(bar_table(&[none]).is_none());
+    }
+
+    #[test]
+    fn the_bar_column_follows_the_rows() {
+        let rows = [
+            cell("eth", "good", 0.0, 0.1, 0.0),
+            cell("eth", "bad", 0.0, 0.2, 0.0),
+        ];
+        let labelled: Vec<(Vec<String>, &Metrics)> = rows
+            .iter()
+            .map(|r| (vec![r.cell.clone()], &r.metrics))
+            .collect();
+        let mut t = cell_table("t", &["cell".into()], &labelled, &[names::CR]);
+        let marks: Vec<Option<bool>> = rows.iter().map(|r| bar::meets(&r.metrics)).collect();
+        add_bar_column(&mut t, &marks);
+        assert_eq!(t.header, ["cell", "cr", "bar"]);
+        assert_eq!(t.rows[0], ["eth-good", "0.9000", "✓"]);
+        assert_eq!(t.rows[1], ["eth-bad", "0.9000", ""]);
+        let csv = t.csv();
+        assert_eq!(csv.lines().nth(1), Some("eth-good,0.9,true"));
+        assert_eq!(csv.lines().nth(2), Some("eth-bad,0.9,false"));
+    }
 }

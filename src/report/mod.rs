@@ -436,6 +436,7 @@ pub fn tex(s: &str) -> String {
             '∈' => out.push_str("$\\in$"),
             '⌈' => out.push_str("$\\lceil$"),
             '⌉' => out.push_str("$\\rceil$"),
+            '✓' => out.push_str("$\\checkmark$"),
             c => out.push(c),
         }
     }
