@@ -6,8 +6,9 @@
 # league, and the group-conditional ones. The groups (last speed in 5 bins and the
 # heading change over the history in 3, edges at validation quantiles) are passed to
 # every calibrator; those that ignore groups give exactly their marginal results.
-# The bar (docs/calibrate.md, "The ETH/UCY league"): CR within 0.01 of 0.9,
-# LCE_100 <= 0.10 and <= 1 % infinite intervals, on all five scenes.
+# The bar (docs/calibrate.md, "The ETH/UCY league"; src/metrics.rs, `bar`): CR within
+# 0.01 of 0.9, LCE_100 <= 0.10 and <= 1 % infinite intervals, on all five scenes. The
+# league table's `bar` column marks each cell, the `bar` preset shows calibrator x scene.
 # About 45 s on 2 shared cores (spci is most of it).
 name: eth-ucy-league
 seed: 7
@@ -58,6 +59,11 @@ matrix:
     - {name: mvp, params: {n_buckets: 200}}
     - {name: mvp, params: {normalize_by_counts: false}}
     - {name: mvp, params: {normalize_by_counts: false, bound_factor: 3.0}}
+    # issue 19's target: the quantile tracker on ln(score). Its default lr 0.5 was
+    # chosen after a sweep on this league (docs/calibrate.md); lr 0.7 also meets the
+    # bar at alpha 0.05 and 0.2.
+    - {name: log_tracker}
+    - {name: log_tracker, params: {lr: 0.7}}
 tables:
   - rows: [calibrator]
     cols: [dataset.params.scene]

@@ -378,6 +378,7 @@ const EQUIVARIANT: &[(&str, &str)] = &[
     ("dtaci", "{convention: reference}"),
     ("sf_ogd", "{convention: reference}"),
     ("saocp", "{convention: reference}"),
+    ("log_tracker", "{q0: Q0}"),
 ];
 
 fn scaled(params: &str, c: f64) -> String {

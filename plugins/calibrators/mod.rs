@@ -18,6 +18,7 @@ cuqds_contract::registry!(pub static CALIBRATORS: "calibrator", dyn Calibrator =
     nexcp,
     mondrian,
     mvp,
+    log_tracker,
 ]);
 
 /// Shared pieces of the salesforce/online_conformal conventions (not a plugin).
