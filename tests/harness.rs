@@ -639,3 +639,103 @@ fn launcher_links_no_libtorch_and_hands_model_verbs_to_the_engine() {
         "{text}"
     );
 }
+
+/// Two groups (estimators `constant` 1 and 2, neither with a joint loss) that share one
+/// mlp checkpoint, trained for a few seconds (issue 25).
+const SHARED_CHECKPOINT: &str = "\
+name: shared
+seed: 5
+dataset: {name: synthetic, params: {train: 6000, val: 300, test: 300}}
+model: {name: mlp, params: {hidden: [128, 128]}}
+train: {epochs: 3, batch_size: 64, device: cpu, threads: 1}
+matrix:
+  estimator: [{name: constant, params: {value: 1}}, {name: constant, params: {value: 2}}]
+";
+
+/// `cuqds run cfg --out out --cache-dir cache -q` plus `extra`, as a started child.
+fn spawn_run(cfg: &Path, out: &Path, cache: &Path, extra: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_cuqds"))
+        .args(["run", cfg.to_str().unwrap(), "-q", "--out"])
+        .args([out, Path::new("--cache-dir"), cache])
+        .args(extra)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run cuqds")
+}
+
+/// `cached` of every `training/*/train.json` of run directories `runs`, in order.
+fn cached_flags(runs: &[&Path]) -> Vec<bool> {
+    let mut flags = Vec::new();
+    for run in runs {
+        let mut logs: Vec<PathBuf> = std::fs::read_dir(run.join("training"))
+            .unwrap()
+            .map(|e| e.unwrap().path().join("train.json"))
+            .collect();
+        logs.sort();
+        for log in logs {
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&log).unwrap()).unwrap();
+            flags.push(v["cached"].as_bool().unwrap());
+        }
+    }
+    flags
+}
+
+/// Complete cache entries (directories with their `report.json`).
+fn entries(cache: &Path) -> usize {
+    std::fs::read_dir(cache)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().join("report.json").exists())
+        .count()
+}
+
+#[test]
+fn two_groups_sharing_a_checkpoint_train_it_once_with_two_jobs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("shared.yaml");
+    std::fs::write(&cfg, SHARED_CHECKPOINT).unwrap();
+    let (out, cache) = (tmp.path().join("out"), tmp.path().join("cache"));
+    let o = spawn_run(&cfg, &out, &cache, &["--jobs", "2"])
+        .wait_with_output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Group 1 trains; group 2 waits for it (the scheduler gives its worker nothing
+    // else to do here) and loads the checkpoint.
+    assert_eq!(cached_flags(&[&out]), [false, true]);
+    assert_eq!(entries(&cache), 1);
+    let o = cuqds(&["run", cfg.to_str().unwrap(), "--dry-run"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("2 training/inference group(s), 1 checkpoint(s) to train")
+            && text.contains("group(s) 2 reuse the checkpoint of group 1"),
+        "{text}"
+    );
+}
+
+#[test]
+fn two_processes_on_one_cache_train_a_key_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("shared.yaml");
+    // One group: each process needs the one checkpoint.
+    let one = SHARED_CHECKPOINT.replace(", {name: constant, params: {value: 2}}", "");
+    std::fs::write(&cfg, one).unwrap();
+    let cache = tmp.path().join("cache");
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let runs = [
+        spawn_run(&cfg, &a, &cache, &[]),
+        spawn_run(&cfg, &b, &cache, &[]),
+    ];
+    for r in runs {
+        let o = r.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let mut flags = cached_flags(&[&a, &b]);
+    flags.sort();
+    assert_eq!(flags, [false, true], "one process trains, the other loads");
+    assert_eq!(entries(&cache), 1);
+    assert_eq!(
+        std::fs::read_to_string(a.join("summary.json")).unwrap(),
+        std::fs::read_to_string(b.join("summary.json")).unwrap()
+    );
+}

@@ -9,9 +9,10 @@ pub mod fit;
 pub mod torch;
 pub mod train;
 
-use cuqds::config::{Erased, Families};
+use cuqds::config::{Cell, Erased, Experiment, Families};
 use cuqds::pipeline::{Backend, Fitted, GroupCtx, Loaded};
 use cuqds_contract::{BuildCtx, PluginSpec, Problems};
+use cuqds_plugins::DATASETS;
 use cuqds_plugins_torch::{ESTIMATORS, MODELS};
 
 /// The libtorch backend of the pipeline.
@@ -41,6 +42,36 @@ pub fn load_config(
     cuqds::config::load_with(path, families())
 }
 
+/// The cache key (entry name) of the checkpoint that `cell`'s group trains, as
+/// [`train::Trainer`] computes it, from plugins built afresh (the config check's
+/// instances stay for the run): `None` for a model without gradient training or with
+/// `train.cache: false`, or where a plugin does not build (the run then reports it).
+fn checkpoint_key(exp: &Experiment, cell: &Cell) -> Option<String> {
+    let cfg = &cell.config;
+    if !cfg.train.cache {
+        return None;
+    }
+    let ctx = |family| cfg.build_ctx(family, &exp.base_dir);
+    let mut model = MODELS.build(&cfg.model, &ctx("model")).ok()?;
+    model.trainable()?;
+    let mut estimator = ESTIMATORS.build(&cfg.estimator, &ctx("estimator")).ok()?;
+    // As in `Trainer::run_as`: the estimator's spec is part of the key only when its
+    // joint loss takes part (w2 > 0).
+    let trains_l2 = estimator.joint().is_some() && cfg.train.w2 != 0.0;
+    let dataset = DATASETS.build(&cfg.dataset, &ctx("dataset")).ok()?;
+    let device = train::resolve_device(cfg.train.device).ok()?;
+    let json = train::cache_key_json(
+        &dataset.describe(),
+        &cfg.model,
+        trains_l2.then_some(&cfg.estimator),
+        &cfg.train,
+        device,
+        cfg.seed,
+        train::code_identity(),
+    );
+    Some(train::cache_key(&json))
+}
+
 impl Backend for TorchBackend {
     fn families(&self) -> Families {
         families()
@@ -54,6 +85,10 @@ impl Backend for TorchBackend {
 
     fn fit(&self, ctx: &GroupCtx, data: &Loaded) -> cuqds::Result<Fitted> {
         fit::fit(ctx, data)
+    }
+
+    fn checkpoint_key(&self, exp: &Experiment, cells: &[&Cell]) -> Option<String> {
+        checkpoint_key(exp, cells.first()?)
     }
 
     fn plugin_listing(&self) -> String {

@@ -66,7 +66,8 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
 pub fn exec(a: Args, progress: Progress, backend: &dyn Backend) -> Result<()> {
     let full = config::load_with(&a.config, backend.families())?;
     if a.dry_run {
-        print!("{}", crate::report::cells::dry_run(&full));
+        let keys = pipeline::checkpoint_keys(&full, backend);
+        print!("{}", crate::report::cells::dry_run(&full, &keys));
         return Ok(());
     }
     let exp = match a.shard {

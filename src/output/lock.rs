@@ -1,4 +1,5 @@
-//! [`RunLock`]: one writer per run directory (`cuqds run`, `merge`).
+//! [`RunLock`]: one writer per run directory (`cuqds run`, `merge`); [`EntryLock`]: one
+//! training per checkpoint cache entry (a second process, or thread, waits for it).
 //!
 //! Two runs writing the same directory would interleave their cells and summaries, so
 //! the writer holds an advisory lock on `<dir>/cuqds.lock` for as long as it writes;
@@ -139,6 +140,27 @@ fn try_flock(_: &File) -> std::io::Result<Try> {
     Ok(Try::Unsupported)
 }
 
+/// Wait for the exclusive `flock` (a signal that interrupts the wait retries it).
+#[cfg(unix)]
+fn flock_wait(f: &File) -> std::io::Result<()> {
+    use std::os::unix::io::AsRawFd;
+    loop {
+        // SAFETY: as in `try_flock`.
+        if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) } == 0 {
+            return Ok(());
+        }
+        let e = std::io::Error::last_os_error();
+        if e.kind() != std::io::ErrorKind::Interrupted {
+            return Err(e);
+        }
+    }
+}
+
+#[cfg(not(unix))]
+fn flock_wait(_: &File) -> std::io::Result<()> {
+    Ok(())
+}
+
 /// Whether the open `file` is still the file at `path` (the holder removes the file
 /// when it finishes; a lock taken on the removed file would guard nothing).
 #[cfg(unix)]
@@ -219,6 +241,63 @@ impl RunLock {
     }
 }
 
+/// A held lock on one checkpoint cache entry, `<cache>/<key>.lock` (issue 25): whoever
+/// trains the entry holds it from before it looks into the cache until the entry is
+/// saved, so a second process (a shard, a Slurm task) or a second thread of the same
+/// process that needs the same checkpoint waits, then finds the entry complete and
+/// loads it: one key is never trained twice at once. `flock` locks of separate opens
+/// exclude each other also within one process. Released, and the file removed, on
+/// drop; on a file system without locks nothing is locked (the cache still works, but
+/// two processes may then both train).
+#[derive(Debug)]
+pub struct EntryLock(Option<RunLock>);
+
+impl EntryLock {
+    /// Lock `path` (its directory is created), waiting as long as another holds it;
+    /// `waiting` is called once, with the holder, before a wait.
+    pub fn wait(path: &Path, waiting: impl FnOnce(Option<Holder>)) -> Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(io_err(dir, "cannot create the cache"))?;
+        }
+        let mut waiting = Some(waiting);
+        // A retry only when the holder removed the file between our open and lock.
+        for _ in 0..1000 {
+            let mut file = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .open(path)
+                .map_err(io_err(path, "cannot open the lock file"))?;
+            match try_flock(&file).map_err(io_err(path, "cannot lock"))? {
+                Try::Unsupported => return Ok(Self(None)),
+                Try::Busy => {
+                    if let Some(w) = waiting.take() {
+                        w(read_holder(&mut file));
+                    }
+                    flock_wait(&file).map_err(io_err(path, "cannot lock"))?;
+                }
+                Try::Locked => {}
+            }
+            if !is_current(&file, path) {
+                continue;
+            }
+            write_holder(&mut file, path)?;
+            let path = path.to_path_buf();
+            return Ok(Self(Some(RunLock { path, _file: file })));
+        }
+        Err(Error::failed(format!(
+            "{}: the lock file keeps being replaced",
+            path.display()
+        )))
+    }
+
+    /// Whether the lock is held (`false` on a file system without locks).
+    pub fn held(&self) -> bool {
+        self.0.is_some()
+    }
+}
+
 fn read_holder(file: &mut File) -> Option<Holder> {
     let mut text = String::new();
     file.rewind().ok()?;
@@ -246,6 +325,7 @@ impl Drop for RunLock {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::Mutex;
 
     #[test]
     fn a_second_lock_fails_naming_the_holder_and_drop_releases_it() {
@@ -267,6 +347,41 @@ mod tests {
         assert!(!dir.join(LOCK_FILE).exists(), "removed on drop");
         let again = RunLock::acquire(&dir).unwrap();
         drop(again);
+    }
+
+    #[test]
+    fn an_entry_lock_waits_for_its_holder_and_names_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("cache").join("k.lock");
+        let first = EntryLock::wait(&path, |_| panic!("nobody holds it")).unwrap();
+        assert!(first.held());
+        let order = Mutex::new(Vec::new());
+        std::thread::scope(|s| {
+            let second = s.spawn(|| {
+                let l = EntryLock::wait(&path, |h| {
+                    let pid = h.map(|h| h.pid);
+                    order.lock().unwrap().push(format!("waits for {pid:?}"));
+                })
+                .unwrap();
+                order.lock().unwrap().push("second".to_string());
+                l
+            });
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            order.lock().unwrap().push("first done".to_string());
+            drop(first);
+            let second = second.join().unwrap();
+            assert!(second.held());
+        });
+        let me = std::process::id();
+        assert_eq!(
+            *order.lock().unwrap(),
+            [
+                format!("waits for {:?}", Some(me)),
+                "first done".to_string(),
+                "second".to_string()
+            ]
+        );
+        assert!(!path.exists(), "removed on drop");
     }
 
     #[test]

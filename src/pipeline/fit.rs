@@ -5,7 +5,7 @@
 //! is `cuqds-engine`'s; this crate never links libtorch.
 use super::load::Loaded;
 use super::GroupCtx;
-use crate::config::Families;
+use crate::config::{Cell, Experiment, Families};
 use crate::error::Result;
 use cuqds_contract::{BaseModel, Estimator};
 
@@ -24,6 +24,14 @@ pub trait Backend: Sync {
     fn set_threads(&self, threads: usize);
     /// Build, train and fit the group's model and estimator.
     fn fit(&self, ctx: &GroupCtx, data: &Loaded) -> Result<Fitted>;
+    /// The checkpoint cache key the group `cells` of `exp` trains (the entry's name),
+    /// `None` where it trains nothing another group could reuse (no gradient-trained
+    /// model, `train.cache: false`, a plugin that does not build). Groups with one key
+    /// share one training: [`crate::pipeline::run`] never runs two of them at once, so
+    /// the later ones load the checkpoint the first one saved. Default: `None`.
+    fn checkpoint_key(&self, _exp: &Experiment, _cells: &[&Cell]) -> Option<String> {
+        None
+    }
     /// `cuqds plugins`: the listing of the model and estimator families.
     fn plugin_listing(&self) -> String;
     /// `cuqds info`: lines about libtorch (version check, CUDA).

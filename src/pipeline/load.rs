@@ -17,17 +17,33 @@ pub struct Loaded {
     pub info: Arc<DatasetInfo>,
 }
 
-/// Loaded datasets by (seed, dataset spec), shared by the worker threads.
+/// Loaded datasets by (seed, dataset spec), shared by the worker threads. Each key has
+/// its own slot, locked while the first group loads it: a second group of the same
+/// data waits for that load and shares its `Arc`, instead of generating (or reading)
+/// the splits a second time at the same moment; groups of other data load meanwhile.
 #[derive(Default)]
-pub(super) struct DataCache(Mutex<HashMap<String, Loaded>>);
+pub(super) struct DataCache(Mutex<HashMap<String, Arc<Mutex<Option<Loaded>>>>>);
 
 /// The group's splits, from the cache or loaded (and checked) now.
 pub(super) fn load(ctx: &GroupCtx, cache: &DataCache) -> Result<Loaded> {
     let cfg = ctx.config();
     let key = serde_json::json!({"seed": cfg.seed, "dataset": cfg.dataset}).to_string();
-    if let Some(hit) = cache.0.lock().ok().and_then(|c| c.get(&key).cloned()) {
-        return Ok(hit);
+    let slot = match cache.0.lock() {
+        Ok(mut c) => c.entry(key).or_default().clone(),
+        Err(_) => Arc::default(),
+    };
+    let mut slot = slot.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(hit) = slot.as_ref() {
+        return Ok(hit.clone());
     }
+    let loaded = load_now(ctx)?;
+    *slot = Some(loaded.clone());
+    Ok(loaded)
+}
+
+/// Load and check the group's dataset.
+fn load_now(ctx: &GroupCtx) -> Result<Loaded> {
+    let cfg = ctx.config();
     let name = &cfg.dataset.name;
     let sp = ctx
         .progress
@@ -47,13 +63,9 @@ pub(super) fn load(ctx: &GroupCtx, cache: &DataCache) -> Result<Loaded> {
             .map_err(|e| super::infer::bad_output(&format!("dataset {name} ({split} split)"), e))?;
     }
     sp.finish();
-    let loaded = Loaded {
+    Ok(Loaded {
         info: Arc::new(splits.info.clone()),
         splits: Arc::new(splits),
         described: ds.describe(),
-    };
-    if let Ok(mut c) = cache.0.lock() {
-        c.insert(key, loaded.clone());
-    }
-    Ok(loaded)
+    })
 }

@@ -24,6 +24,7 @@ mod infer;
 pub mod interrupt;
 pub mod load;
 mod record;
+mod schedule;
 
 pub use calibrate::{calibrate, Calibration};
 pub use fit::{Backend, Fitted};
@@ -34,7 +35,6 @@ use crate::config::{Cell, CellConfig, Experiment};
 use crate::error::Result;
 use crate::progress::Progress;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// Receives each finished cell so that outputs are written as soon as they exist, and
@@ -119,7 +119,10 @@ impl GroupCtx<'_> {
 /// Run every cell of an experiment, handing each finished cell to `sink`. Cells the
 /// sink reports as already complete (`--resume`) are not recomputed; a group whose
 /// cells are all complete is skipped entirely. Up to `jobs` groups run at once, each
-/// on its own thread with its own tensors; results come back in cell order.
+/// on its own thread with its own tensors; results come back in cell order. Groups
+/// that share a checkpoint ([`Backend::checkpoint_key`]) never run at the same time:
+/// a worker passes over a group whose checkpoint another worker is training and takes
+/// the next one, so the checkpoint is trained once and the later groups load it.
 pub fn run(
     exp: &Experiment,
     backend: &dyn Backend,
@@ -128,37 +131,27 @@ pub fn run(
     jobs: usize,
     opts: &RunOptions,
 ) -> Result<Vec<CellResult>> {
+    let groups = exp.groups();
+    let keys = checkpoint_keys(exp, backend);
     let runner = Runner {
         exp,
         backend,
-        groups: exp.groups(),
+        queue: schedule::Queue::new(keys),
+        groups,
         data: load::DataCache::default(),
         progress,
         sink,
         bar: progress.bar(exp.cells.len() as u64, "cells"),
         opts,
     };
-    let next = AtomicUsize::new(0);
     let outcome: Mutex<Vec<Result<Vec<CellResult>>>> = Mutex::new(Vec::new());
-    let failed = || {
-        outcome
-            .lock()
-            .map_or(true, |o| o.iter().any(Result::is_err))
-    };
-    let worker = || loop {
-        let gi = next.fetch_add(1, Ordering::SeqCst);
-        if gi >= runner.groups.len() || failed() {
-            break;
-        }
-        if let Err(e) = interrupt::check() {
+    let worker = || {
+        while let Some((gi, trained)) = runner.queue.take() {
+            let r = interrupt::check().and_then(|()| runner.group(gi, trained));
+            runner.queue.done(gi, r.is_ok());
             if let Ok(mut o) = outcome.lock() {
-                o.push(Err(e));
+                o.push(r);
             }
-            break;
-        }
-        let r = runner.group(gi);
-        if let Ok(mut o) = outcome.lock() {
-            o.push(r);
         }
     };
     std::thread::scope(|s| {
@@ -176,11 +169,21 @@ pub fn run(
     Ok(results)
 }
 
+/// The checkpoint cache key of each group of [`Experiment::groups`]
+/// ([`Backend::checkpoint_key`]); groups with one key share one training.
+pub fn checkpoint_keys(exp: &Experiment, backend: &dyn Backend) -> Vec<Option<String>> {
+    exp.groups()
+        .iter()
+        .map(|g| backend.checkpoint_key(exp, g))
+        .collect()
+}
+
 /// What the worker threads share.
 struct Runner<'a> {
     exp: &'a Experiment,
     backend: &'a dyn Backend,
     groups: Vec<Vec<&'a Cell>>,
+    queue: schedule::Queue,
     data: load::DataCache,
     progress: &'a Progress,
     sink: &'a dyn CellSink,
@@ -190,7 +193,9 @@ struct Runner<'a> {
 
 impl Runner<'_> {
     /// Group `gi` through the stages; cells the sink already holds are taken from it.
-    fn group(&self, gi: usize) -> Result<Vec<CellResult>> {
+    /// `trained`: an earlier group of this run trained its checkpoint, which it then
+    /// loads even with `--retrain`.
+    fn group(&self, gi: usize, trained: bool) -> Result<Vec<CellResult>> {
         let mut results = Vec::new();
         let mut pending = Vec::new();
         for &c in &self.groups[gi] {
@@ -205,12 +210,20 @@ impl Runner<'_> {
         if pending.is_empty() {
             return Ok(results);
         }
+        let reuse;
+        let mut opts = self.opts;
+        if trained && opts.cache.retrain {
+            let mut o = opts.clone();
+            o.cache.retrain = false;
+            reuse = o;
+            opts = &reuse;
+        }
         let ctx = GroupCtx {
             exp: self.exp,
             cells: pending,
             tag: format!("[group {}/{}]", gi + 1, self.groups.len()),
             progress: self.progress,
-            opts: self.opts,
+            opts,
         };
         let loaded = load::load(&ctx, &self.data)?;
         let fitted = self.backend.fit(&ctx, &loaded)?;

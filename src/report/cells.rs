@@ -181,12 +181,19 @@ pub fn league_table(exp: &Experiment, results: &[CellResult]) -> String {
 }
 
 /// `cuqds run --dry-run`: the cells of an experiment, one row each, with the training
-/// and inference group they share.
-pub fn dry_run(exp: &Experiment) -> String {
+/// and inference group they share and, from `checkpoints` (each group's cache key,
+/// `pipeline::checkpoint_keys`), the group whose training of the checkpoint they use
+/// (groups with one key train it once; `–`: no cached checkpoint).
+pub fn dry_run(exp: &Experiment, checkpoints: &[Option<String>]) -> String {
     let groups = exp.groups();
+    // The first group with each key trains it.
+    let trains = |g: usize| {
+        let key = checkpoints.get(g)?.as_ref()?;
+        checkpoints.iter().position(|k| k.as_ref() == Some(key))
+    };
     let mut header = vec!["cell".to_string()];
     header.extend(exp.axes.iter().cloned());
-    header.push("group".into());
+    header.extend(["group".into(), "checkpoint".into()]);
     let mut body = Vec::new();
     for c in &exp.cells {
         let g = groups
@@ -196,12 +203,29 @@ pub fn dry_run(exp: &Experiment) -> String {
         let mut row = vec![c.id.clone()];
         row.extend(c.axes.iter().map(|(_, v)| v.clone()));
         row.push((g + 1).to_string());
+        row.push(trains(g).map_or("–".into(), |t| format!("group {}", t + 1)));
         body.push(row);
     }
+    let mut shared = Vec::new();
+    for t in 0..groups.len() {
+        let users: Vec<String> = (0..groups.len())
+            .filter(|&g| g != t && trains(g) == Some(t))
+            .map(|g| (g + 1).to_string())
+            .collect();
+        if !users.is_empty() {
+            shared.push(format!(
+                "group(s) {} reuse the checkpoint of group {}",
+                users.join(", "),
+                t + 1
+            ));
+        }
+    }
+    let distinct = (0..groups.len()).filter(|&g| trains(g) == Some(g)).count();
     format!(
-        "{}\n{} cell(s), {} training/inference group(s)\n",
+        "{}\n{} cell(s), {} training/inference group(s), {distinct} checkpoint(s) to train{}\n",
         markdown_table(&header, &body),
         exp.cells.len(),
-        groups.len()
+        groups.len(),
+        shared.iter().map(|l| format!("\n{l}")).collect::<String>()
     )
 }
