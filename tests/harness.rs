@@ -739,3 +739,22 @@ fn two_processes_on_one_cache_train_a_key_once() {
         std::fs::read_to_string(b.join("summary.json")).unwrap()
     );
 }
+
+#[test]
+fn groups_sharing_a_checkpoint_land_in_one_shard() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("shared.yaml");
+    std::fs::write(&cfg, SHARED_CHECKPOINT).unwrap();
+    let cache = tmp.path().join("cache");
+    let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
+    for (out, shard) in [(&s1, "1/2"), (&s2, "2/2")] {
+        let o = spawn_run(&cfg, out, &cache, &["--shard", shard])
+            .wait_with_output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    // Both groups in shard 1 (one training, one reuse); shard 2 trains nothing.
+    assert_eq!(cached_flags(&[&s1]), [false, true]);
+    assert!(!s2.join("training").exists());
+    assert_eq!(entries(&cache), 1);
+}

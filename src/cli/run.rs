@@ -72,7 +72,8 @@ pub fn exec(a: Args, progress: Progress, backend: &dyn Backend) -> Result<()> {
     }
     let exp = match a.shard {
         Some((i, n)) => {
-            let part = pipeline::shard(&full, i, n);
+            let keys = pipeline::checkpoint_keys(&full, backend);
+            let part = pipeline::shard(&full, &keys, i, n);
             progress.note(format!("shard {i}/{n}: {} cell(s)", part.cells.len()));
             part
         }

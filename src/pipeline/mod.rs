@@ -2,8 +2,11 @@
 //!
 //! ```text
 //!            Experiment::groups(): cells that share a training and an inference pass
-//!                                        │  (one group per worker at a time)
-//!  load ──── Arc<Splits> of (seed, dataset), cached across groups, never copied
+//!                                        │  (one group per worker at a time; groups that
+//!                                        │  share a checkpoint never at the same time:
+//!                                        │  `schedule`, Backend::checkpoint_key)
+//!  load ──── Arc<Splits> of (seed, dataset), loaded once per process (a second group
+//!            waits for the first load), shared across groups, never copied
 //!  fit ───── model + estimator built once per group; trained jointly (w1·L1 + w2·L2)
 //!            through the trainer, or fitted; then the estimator's post-hoc fit
 //!            (by the libtorch [`Backend`] of `cuqds-engine`)
@@ -234,14 +237,23 @@ impl Runner<'_> {
 }
 
 /// Shard `i` of `n` (1-based) of an experiment: the cells of every training group `g`
-/// with `g mod n = i − 1`, so shards never train the same model and together hold
-/// every cell once.
-pub fn shard(exp: &Experiment, i: usize, n: usize) -> Experiment {
+/// with `c mod n = i − 1`, where `c` is the first group with `g`'s checkpoint
+/// (`checkpoints`, [`checkpoint_keys`]; `g` itself for a group without one), so that
+/// groups sharing a checkpoint land in one shard: shards never train the same model,
+/// and together hold every cell once. Without shared checkpoints `c = g`.
+pub fn shard(exp: &Experiment, checkpoints: &[Option<String>], i: usize, n: usize) -> Experiment {
+    let class = |g: usize| {
+        checkpoints
+            .get(g)
+            .and_then(Option::as_ref)
+            .and_then(|k| checkpoints.iter().position(|c| c.as_ref() == Some(k)))
+            .unwrap_or(g)
+    };
     let keep: std::collections::HashSet<&str> = exp
         .groups()
         .into_iter()
         .enumerate()
-        .filter(|(g, _)| n > 0 && g % n == i.wrapping_sub(1))
+        .filter(|(g, _)| n > 0 && class(*g) % n == i.wrapping_sub(1))
         .flat_map(|(_, cells)| cells.into_iter().map(|c| c.id.as_str()))
         .collect();
     let mut part = exp.clone();
