@@ -135,7 +135,11 @@ pub fn run(
     opts: &RunOptions,
 ) -> Result<Vec<CellResult>> {
     let groups = exp.groups();
-    let keys = checkpoint_keys(exp, backend);
+    // Without a cache directory nothing is saved, so nothing can be shared.
+    let keys = match opts.cache.dir {
+        Some(_) => checkpoint_keys(exp, backend),
+        None => vec![None; groups.len()],
+    };
     let runner = Runner {
         exp,
         backend,
