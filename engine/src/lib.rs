@@ -10,6 +10,7 @@ pub mod torch;
 pub mod train;
 
 use cuqds::config::{Cell, Erased, Experiment, Families};
+use cuqds::output::lock::{EntryLock, Holder};
 use cuqds::pipeline::{Backend, Fitted, GroupCtx, Loaded};
 use cuqds_contract::{BuildCtx, PluginSpec, Problems};
 use cuqds_plugins::DATASETS;
@@ -72,6 +73,30 @@ fn checkpoint_key(exp: &Experiment, cell: &Cell) -> Option<String> {
     Some(train::cache_key(&json))
 }
 
+/// The lock on the cache entry of the group's checkpoint, `<cache>/<key>.lock`
+/// ([`EntryLock`]), when the group trains one that is kept (issue 25): whoever trains
+/// an entry holds it from before the trainer looks into the cache until the entry is
+/// saved. Taken here, around the fit stage, rather than in the trainer, so that the
+/// code identity of the cache (`engine/src/train`, `fit.rs`) and with it every cached
+/// checkpoint stays valid. A wait is reported in one progress line.
+fn entry_lock(ctx: &GroupCtx) -> cuqds::Result<Option<EntryLock>> {
+    let (Some(dir), Some(cell)) = (&ctx.opts.cache.dir, ctx.cells.first()) else {
+        return Ok(None);
+    };
+    let Some(key) = checkpoint_key(ctx.exp, cell) else {
+        return Ok(None);
+    };
+    let waiting = |holder: Option<Holder>| {
+        let who = holder.map_or("another training".into(), |h| h.to_string());
+        ctx.progress.note(format!(
+            "{} waiting for {who}, which trains the same checkpoint {}",
+            ctx.tag,
+            &key[..12]
+        ));
+    };
+    EntryLock::wait(&dir.join(format!("{key}.lock")), waiting).map(Some)
+}
+
 impl Backend for TorchBackend {
     fn families(&self) -> Families {
         families()
@@ -84,6 +109,9 @@ impl Backend for TorchBackend {
     }
 
     fn fit(&self, ctx: &GroupCtx, data: &Loaded) -> cuqds::Result<Fitted> {
+        // Held until the group's model is trained and saved: another process (or
+        // thread) that needs this checkpoint waits, then loads it.
+        let _lock = entry_lock(ctx)?;
         fit::fit(ctx, data)
     }
 

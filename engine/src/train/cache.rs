@@ -143,12 +143,6 @@ impl CheckpointCache {
         self.entry.as_deref()
     }
 
-    /// `<cache>/<key>.lock`, the entry's lock file, when the entry is kept.
-    pub fn lock_path(&self) -> Option<PathBuf> {
-        let dir = self.entry.as_deref().filter(|_| self.keep)?;
-        Some(dir.with_extension("lock"))
-    }
-
     /// Load a complete cached entry into `model` (and `joint`) when reuse is allowed.
     /// `Ok(None)`: nothing to reuse; an error: the entry exists but is damaged or does
     /// not fit (the caller reports it, trains and overwrites it). Every file is checked

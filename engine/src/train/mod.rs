@@ -42,7 +42,6 @@ pub use optim::lr_at;
 
 use cache::device_name;
 use cuqds::config::{DeviceChoice, TrainConfig};
-use cuqds::output::lock::{EntryLock, Holder};
 use cuqds::progress::Progress;
 use cuqds_contract::{PluginError, PluginSpec, Trajectories};
 use cuqds_contract_torch::train::{
@@ -309,9 +308,6 @@ impl Trainer<'_> {
             }
         }
         let cache = self.checkpoint(joint.is_some(), device, code);
-        // Held until the entry is saved: another process or thread that needs this
-        // checkpoint waits here, then loads it instead of training it too.
-        let _lock = self.lock(&cache)?;
         let (model_parameters, estimator_parameters) = parameter_counts(model, joint.as_deref());
         if let Some(mut report) = self.cached(&cache, model, joint.as_deref_mut()) {
             if let Some(j) = joint {
@@ -369,28 +365,6 @@ impl Trainer<'_> {
             code,
         );
         CheckpointCache::new(key_json, self.cache, self.cfg.cache)
-    }
-
-    /// The lock on the cache entry ([`EntryLock`]), when the entry is kept; while
-    /// another holder trains it, one progress line says whom this training waits for.
-    fn lock(&self, cache: &CheckpointCache) -> Result<Option<EntryLock>, TrainError> {
-        let Some(lock) = cache.lock_path() else {
-            return Ok(None);
-        };
-        let waiting = |holder: Option<Holder>| {
-            let who = holder.map_or("another training".into(), |h| h.to_string());
-            self.progress.note(format!(
-                "{} waiting for {who}, which trains the same checkpoint {}",
-                self.tag,
-                short(cache.key())
-            ));
-        };
-        EntryLock::wait(&lock, waiting)
-            .map(Some)
-            .map_err(|e| TrainError::Io {
-                context: e.to_string(),
-                source: std::io::Error::other("cannot lock the cache entry"),
-            })
     }
 
     /// The cached checkpoint, loaded into the networks, when one may be reused; an
