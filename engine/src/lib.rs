@@ -9,9 +9,11 @@ pub mod fit;
 pub mod torch;
 pub mod train;
 
-use cuqds::config::{Erased, Families};
+use cuqds::config::{Cell, Erased, Experiment, Families};
+use cuqds::output::lock::{EntryLock, Holder};
 use cuqds::pipeline::{Backend, Fitted, GroupCtx, Loaded};
 use cuqds_contract::{BuildCtx, PluginSpec, Problems};
+use cuqds_plugins::DATASETS;
 use cuqds_plugins_torch::{ESTIMATORS, MODELS};
 
 /// The libtorch backend of the pipeline.
@@ -41,6 +43,60 @@ pub fn load_config(
     cuqds::config::load_with(path, families())
 }
 
+/// The cache key (entry name) of the checkpoint that `cell`'s group trains, as
+/// [`train::Trainer`] computes it, from plugins built afresh (the config check's
+/// instances stay for the run): `None` for a model without gradient training or with
+/// `train.cache: false`, or where a plugin does not build (the run then reports it).
+fn checkpoint_key(exp: &Experiment, cell: &Cell) -> Option<String> {
+    let cfg = &cell.config;
+    if !cfg.train.cache {
+        return None;
+    }
+    let ctx = |family| cfg.build_ctx(family, &exp.base_dir);
+    let mut model = MODELS.build(&cfg.model, &ctx("model")).ok()?;
+    model.trainable()?;
+    let mut estimator = ESTIMATORS.build(&cfg.estimator, &ctx("estimator")).ok()?;
+    // As in `Trainer::run_as`: the estimator's spec is part of the key only when its
+    // joint loss takes part (w2 > 0).
+    let trains_l2 = estimator.joint().is_some() && cfg.train.w2 != 0.0;
+    let dataset = DATASETS.build(&cfg.dataset, &ctx("dataset")).ok()?;
+    let device = train::resolve_device(cfg.train.device).ok()?;
+    let json = train::cache_key_json(
+        &dataset.describe(),
+        &cfg.model,
+        trains_l2.then_some(&cfg.estimator),
+        &cfg.train,
+        device,
+        cfg.seed,
+        train::code_identity(),
+    );
+    Some(train::cache_key(&json))
+}
+
+/// The lock on the cache entry of the group's checkpoint, `<cache>/<key>.lock`
+/// ([`EntryLock`]), when the group trains one that is kept (issue 25): whoever trains
+/// an entry holds it from before the trainer looks into the cache until the entry is
+/// saved. Taken here, around the fit stage, rather than in the trainer, so that the
+/// code identity of the cache (`engine/src/train`, `fit.rs`) and with it every cached
+/// checkpoint stays valid. A wait is reported in one progress line.
+fn entry_lock(ctx: &GroupCtx) -> cuqds::Result<Option<EntryLock>> {
+    let (Some(dir), Some(cell)) = (&ctx.opts.cache.dir, ctx.cells.first()) else {
+        return Ok(None);
+    };
+    let Some(key) = checkpoint_key(ctx.exp, cell) else {
+        return Ok(None);
+    };
+    let waiting = |holder: Option<Holder>| {
+        let who = holder.map_or("another training".into(), |h| h.to_string());
+        ctx.progress.note(format!(
+            "{} waiting for {who}, which trains the same checkpoint {}",
+            ctx.tag,
+            &key[..12]
+        ));
+    };
+    EntryLock::wait(&dir.join(format!("{key}.lock")), waiting).map(Some)
+}
+
 impl Backend for TorchBackend {
     fn families(&self) -> Families {
         families()
@@ -53,7 +109,14 @@ impl Backend for TorchBackend {
     }
 
     fn fit(&self, ctx: &GroupCtx, data: &Loaded) -> cuqds::Result<Fitted> {
+        // Held until the group's model is trained and saved: another process (or
+        // thread) that needs this checkpoint waits, then loads it.
+        let _lock = entry_lock(ctx)?;
         fit::fit(ctx, data)
+    }
+
+    fn checkpoint_key(&self, exp: &Experiment, cells: &[&Cell]) -> Option<String> {
+        checkpoint_key(exp, cells.first()?)
     }
 
     fn plugin_listing(&self) -> String {

@@ -66,12 +66,14 @@ fn parse_shard(s: &str) -> std::result::Result<(usize, usize), String> {
 pub fn exec(a: Args, progress: Progress, backend: &dyn Backend) -> Result<()> {
     let full = config::load_with(&a.config, backend.families())?;
     if a.dry_run {
-        print!("{}", crate::report::cells::dry_run(&full));
+        let keys = pipeline::checkpoint_keys(&full, backend);
+        print!("{}", crate::report::cells::dry_run(&full, &keys));
         return Ok(());
     }
     let exp = match a.shard {
         Some((i, n)) => {
-            let part = pipeline::shard(&full, i, n);
+            let keys = pipeline::checkpoint_keys(&full, backend);
+            let part = pipeline::shard(&full, &keys, i, n);
             progress.note(format!("shard {i}/{n}: {} cell(s)", part.cells.len()));
             part
         }

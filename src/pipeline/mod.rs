@@ -2,8 +2,11 @@
 //!
 //! ```text
 //!            Experiment::groups(): cells that share a training and an inference pass
-//!                                        │  (one group per worker at a time)
-//!  load ──── Arc<Splits> of (seed, dataset), cached across groups, never copied
+//!                                        │  (one group per worker at a time; groups that
+//!                                        │  share a checkpoint never at the same time:
+//!                                        │  `schedule`, Backend::checkpoint_key)
+//!  load ──── Arc<Splits> of (seed, dataset), loaded once per process (a second group
+//!            waits for the first load), shared across groups, never copied
 //!  fit ───── model + estimator built once per group; trained jointly (w1·L1 + w2·L2)
 //!            through the trainer, or fitted; then the estimator's post-hoc fit
 //!            (by the libtorch [`Backend`] of `cuqds-engine`)
@@ -24,6 +27,7 @@ mod infer;
 pub mod interrupt;
 pub mod load;
 mod record;
+mod schedule;
 
 pub use calibrate::{calibrate, Calibration};
 pub use fit::{Backend, Fitted};
@@ -34,7 +38,6 @@ use crate::config::{Cell, CellConfig, Experiment};
 use crate::error::Result;
 use crate::progress::Progress;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// Receives each finished cell so that outputs are written as soon as they exist, and
@@ -119,7 +122,10 @@ impl GroupCtx<'_> {
 /// Run every cell of an experiment, handing each finished cell to `sink`. Cells the
 /// sink reports as already complete (`--resume`) are not recomputed; a group whose
 /// cells are all complete is skipped entirely. Up to `jobs` groups run at once, each
-/// on its own thread with its own tensors; results come back in cell order.
+/// on its own thread with its own tensors; results come back in cell order. Groups
+/// that share a checkpoint ([`Backend::checkpoint_key`]) never run at the same time:
+/// a worker passes over a group whose checkpoint another worker is training and takes
+/// the next one, so the checkpoint is trained once and the later groups load it.
 pub fn run(
     exp: &Experiment,
     backend: &dyn Backend,
@@ -128,37 +134,31 @@ pub fn run(
     jobs: usize,
     opts: &RunOptions,
 ) -> Result<Vec<CellResult>> {
+    let groups = exp.groups();
+    // Without a cache directory nothing is saved, so nothing can be shared.
+    let keys = match opts.cache.dir {
+        Some(_) => checkpoint_keys(exp, backend),
+        None => vec![None; groups.len()],
+    };
     let runner = Runner {
         exp,
         backend,
-        groups: exp.groups(),
+        queue: schedule::Queue::new(keys),
+        groups,
         data: load::DataCache::default(),
         progress,
         sink,
         bar: progress.bar(exp.cells.len() as u64, "cells"),
         opts,
     };
-    let next = AtomicUsize::new(0);
     let outcome: Mutex<Vec<Result<Vec<CellResult>>>> = Mutex::new(Vec::new());
-    let failed = || {
-        outcome
-            .lock()
-            .map_or(true, |o| o.iter().any(Result::is_err))
-    };
-    let worker = || loop {
-        let gi = next.fetch_add(1, Ordering::SeqCst);
-        if gi >= runner.groups.len() || failed() {
-            break;
-        }
-        if let Err(e) = interrupt::check() {
+    let worker = || {
+        while let Some((gi, trained)) = runner.queue.take() {
+            let r = interrupt::check().and_then(|()| runner.group(gi, trained));
+            runner.queue.done(gi, r.is_ok());
             if let Ok(mut o) = outcome.lock() {
-                o.push(Err(e));
+                o.push(r);
             }
-            break;
-        }
-        let r = runner.group(gi);
-        if let Ok(mut o) = outcome.lock() {
-            o.push(r);
         }
     };
     std::thread::scope(|s| {
@@ -176,11 +176,21 @@ pub fn run(
     Ok(results)
 }
 
+/// The checkpoint cache key of each group of [`Experiment::groups`]
+/// ([`Backend::checkpoint_key`]); groups with one key share one training.
+pub fn checkpoint_keys(exp: &Experiment, backend: &dyn Backend) -> Vec<Option<String>> {
+    exp.groups()
+        .iter()
+        .map(|g| backend.checkpoint_key(exp, g))
+        .collect()
+}
+
 /// What the worker threads share.
 struct Runner<'a> {
     exp: &'a Experiment,
     backend: &'a dyn Backend,
     groups: Vec<Vec<&'a Cell>>,
+    queue: schedule::Queue,
     data: load::DataCache,
     progress: &'a Progress,
     sink: &'a dyn CellSink,
@@ -190,7 +200,9 @@ struct Runner<'a> {
 
 impl Runner<'_> {
     /// Group `gi` through the stages; cells the sink already holds are taken from it.
-    fn group(&self, gi: usize) -> Result<Vec<CellResult>> {
+    /// `trained`: an earlier group of this run trained its checkpoint, which it then
+    /// loads even with `--retrain`.
+    fn group(&self, gi: usize, trained: bool) -> Result<Vec<CellResult>> {
         let mut results = Vec::new();
         let mut pending = Vec::new();
         for &c in &self.groups[gi] {
@@ -205,12 +217,20 @@ impl Runner<'_> {
         if pending.is_empty() {
             return Ok(results);
         }
+        let reuse;
+        let mut opts = self.opts;
+        if trained && opts.cache.retrain {
+            let mut o = opts.clone();
+            o.cache.retrain = false;
+            reuse = o;
+            opts = &reuse;
+        }
         let ctx = GroupCtx {
             exp: self.exp,
             cells: pending,
             tag: format!("[group {}/{}]", gi + 1, self.groups.len()),
             progress: self.progress,
-            opts: self.opts,
+            opts,
         };
         let loaded = load::load(&ctx, &self.data)?;
         let fitted = self.backend.fit(&ctx, &loaded)?;
@@ -221,14 +241,23 @@ impl Runner<'_> {
 }
 
 /// Shard `i` of `n` (1-based) of an experiment: the cells of every training group `g`
-/// with `g mod n = i − 1`, so shards never train the same model and together hold
-/// every cell once.
-pub fn shard(exp: &Experiment, i: usize, n: usize) -> Experiment {
+/// with `c mod n = i − 1`, where `c` is the first group with `g`'s checkpoint
+/// (`checkpoints`, [`checkpoint_keys`]; `g` itself for a group without one), so that
+/// groups sharing a checkpoint land in one shard: shards never train the same model,
+/// and together hold every cell once. Without shared checkpoints `c = g`.
+pub fn shard(exp: &Experiment, checkpoints: &[Option<String>], i: usize, n: usize) -> Experiment {
+    let class = |g: usize| {
+        checkpoints
+            .get(g)
+            .and_then(Option::as_ref)
+            .and_then(|k| checkpoints.iter().position(|c| c.as_ref() == Some(k)))
+            .unwrap_or(g)
+    };
     let keep: std::collections::HashSet<&str> = exp
         .groups()
         .into_iter()
         .enumerate()
-        .filter(|(g, _)| n > 0 && g % n == i.wrapping_sub(1))
+        .filter(|(g, _)| n > 0 && class(*g) % n == i.wrapping_sub(1))
         .flat_map(|(_, cells)| cells.into_iter().map(|c| c.id.as_str()))
         .collect();
     let mut part = exp.clone();
