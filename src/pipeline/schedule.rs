@@ -1,5 +1,6 @@
-//! The order in which worker threads take groups (issue 25): groups in experiment
-//! order, except that a group whose checkpoint (its cache key,
+//! The order in which worker threads take groups (issue 25): the groups that train a
+//! checkpoint first, then the others, each in experiment order ([`Queue::new`]),
+//! except that a group whose checkpoint (its cache key,
 //! [`super::Backend::checkpoint_key`]) another worker is training now waits, and the
 //! worker takes the next group instead. When the training group finishes, the waiting
 //! group runs and loads the checkpoint from the cache, so a checkpoint shared by
@@ -29,10 +30,25 @@ struct State {
 }
 
 impl Queue {
+    /// The groups in the order they are taken: first every group that trains a
+    /// checkpoint (the first group of each key), in experiment order, then the rest
+    /// (groups that load a checkpoint trained before them, and groups without one).
+    /// Training is the long part of a group; when the last trainings start earlier,
+    /// the short groups fill the end of the run instead of one long training running
+    /// alone at the end while the other workers are idle. Results do not depend on
+    /// the order.
     pub(super) fn new(keys: Vec<Option<String>>) -> Self {
+        let trains = |g: usize| {
+            keys[g]
+                .as_ref()
+                .is_some_and(|k| keys.iter().position(|c| c.as_ref() == Some(k)) == Some(g))
+        };
+        let (mut waiting, rest): (Vec<usize>, Vec<usize>) =
+            (0..keys.len()).partition(|&g| trains(g));
+        waiting.extend(rest);
         Self {
             state: Mutex::new(State {
-                waiting: (0..keys.len()).collect(),
+                waiting,
                 training: HashSet::new(),
                 trained: HashSet::new(),
                 failed: false,
@@ -97,10 +113,11 @@ mod tests {
     #[test]
     fn a_group_sharing_a_checkpoint_in_training_waits_and_others_pass_it() {
         let q = Queue::new(keys(&[Some("a"), Some("a"), None, Some("b")]));
+        // The groups that train ("a" by 0, "b" by 3) come first.
         assert_eq!(q.take(), Some((0, false)));
+        assert_eq!(q.take(), Some((3, false)));
         // Group 1 shares "a", which group 0 trains: the next worker takes group 2.
         assert_eq!(q.take(), Some((2, false)));
-        assert_eq!(q.take(), Some((3, false)));
         q.done(0, true);
         assert_eq!(q.take(), Some((1, true)), "\"a\" is trained");
         q.done(1, true);
