@@ -21,7 +21,7 @@ if command -v cargo >/dev/null 2>&1 && [ "${CUQDS_GPU_CHECK_BUILD:-1}" = 1 ]; th
 fi
 if [ -x "$VENV/bin/python3" ] && command -v cargo >/dev/null 2>&1; then
   # The dry run here: the image's torch version from the second venv.
-  export PATH="$PWD/$VENV/bin:$PATH"
+  export PATH="$(cd "$VENV/bin" && pwd):$PATH"
 fi
 if [ ! -f "$BUNDLE/run.sh" ]; then
   echo "gpu-check: no $BUNDLE/run.sh: build it with 'bash scripts/gpu-bundle.sh' on a machine with cargo, then carry $BUNDLE/"
