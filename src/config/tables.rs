@@ -152,9 +152,14 @@ fn strs(v: &[&str]) -> Vec<String> {
     v.iter().map(|s| s.to_string()).collect()
 }
 
-/// The paper's tables (SPEC §8) as pivots over the axes `model`, `estimator`,
-/// `calibrator` (each used only where the run has it).
+/// A named preset as a pivot over the run's axes (each used only where the run has it):
+/// one of the paper's tables (SPEC §8) or one of the harness's own.
 pub fn preset(name: &str) -> Option<Pivot> {
+    paper_preset(name).or_else(|| harness_preset(name))
+}
+
+/// The paper's Tables 1–5 (SPEC §8).
+fn paper_preset(name: &str) -> Option<Pivot> {
     let mut filter = BTreeMap::new();
     let p = match name {
         "accuracy" => {
@@ -212,6 +217,16 @@ pub fn preset(name: &str) -> Option<Pivot> {
                 filter,
             }
         }
+        _ => return None,
+    };
+    Some(p)
+}
+
+/// The harness's own tables: regions, the leaderboard, uncertainty quality, groups and
+/// the bar.
+fn harness_preset(name: &str) -> Option<Pivot> {
+    let filter = BTreeMap::new();
+    let p = match name {
         "regions" => Pivot {
             title: "Regions — coverage and size (m²) by region × calibrator".into(),
             rows: strs(&["estimator", "region"]),
