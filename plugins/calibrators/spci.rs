@@ -131,56 +131,12 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
         rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     // Weighted conditional distribution of the next score: (target, weight).
     let mut dist: Vec<(f64, f64)> = Vec::new();
-    let nodes = (1usize << (p.depth + 1)) - 1;
     for _ in 0..p.trees {
         let mut counts = vec![0u32; n];
         for _ in 0..n {
             counts[rng.random_range(0..n)] += 1;
         }
-        // membership: which node each example currently sits in (usize::MAX = out of bag).
-        let mut node_of: Vec<usize> = counts
-            .iter()
-            .map(|&c| if c > 0 { 0 } else { usize::MAX })
-            .collect();
-        let mut tree: Vec<Node> = (0..nodes)
-            .map(|_| Node {
-                feature: 0,
-                threshold: 0.0,
-                leaf: true,
-            })
-            .collect();
-        for k in 0..(nodes >> 1) {
-            if k > 0 && tree[(k - 1) / 2].leaf {
-                continue;
-            }
-            if let Some((f, thr)) =
-                best_split(&order, &node_of, &counts, k, &feat, &target, p.min_leaf)
-            {
-                tree[k] = Node {
-                    feature: f,
-                    threshold: thr,
-                    leaf: false,
-                };
-                for (i, node) in node_of.iter_mut().enumerate() {
-                    if *node == k {
-                        *node = if feat(i, f) <= thr {
-                            2 * k + 1
-                        } else {
-                            2 * k + 2
-                        };
-                    }
-                }
-            }
-        }
-        // The query's leaf.
-        let mut k = 0;
-        while k < nodes && !tree[k].leaf {
-            k = if query[tree[k].feature] <= tree[k].threshold {
-                2 * k + 1
-            } else {
-                2 * k + 2
-            };
-        }
+        let (node_of, k) = grow_tree(p, &order, &counts, &feat, &target, &query);
         let total: u32 = (0..n).filter(|&i| node_of[i] == k).map(|i| counts[i]).sum();
         if total == 0 {
             continue;
@@ -192,12 +148,75 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
     if dist.is_empty() {
         return f64::INFINITY;
     }
+    narrowest_upper(&mut dist, alpha, p.betas)
+}
+
+/// One tree of the quantile forest on the bootstrap `counts`: the node each example
+/// ends in (`usize::MAX`: out of bag) and the query's leaf.
+fn grow_tree(
+    p: &Params,
+    order: &[Vec<usize>],
+    counts: &[u32],
+    feat: &impl Fn(usize, usize) -> f64,
+    target: &impl Fn(usize) -> f64,
+    query: &[f64],
+) -> (Vec<usize>, usize) {
+    let nodes = (1usize << (p.depth + 1)) - 1;
+    // membership: which node each example currently sits in (usize::MAX = out of bag).
+    let mut node_of: Vec<usize> = counts
+        .iter()
+        .map(|&c| if c > 0 { 0 } else { usize::MAX })
+        .collect();
+    let mut tree: Vec<Node> = (0..nodes)
+        .map(|_| Node {
+            feature: 0,
+            threshold: 0.0,
+            leaf: true,
+        })
+        .collect();
+    for k in 0..(nodes >> 1) {
+        if k > 0 && tree[(k - 1) / 2].leaf {
+            continue;
+        }
+        if let Some((f, thr)) = best_split(order, &node_of, counts, k, feat, target, p.min_leaf) {
+            tree[k] = Node {
+                feature: f,
+                threshold: thr,
+                leaf: false,
+            };
+            for (i, node) in node_of.iter_mut().enumerate() {
+                if *node == k {
+                    *node = if feat(i, f) <= thr {
+                        2 * k + 1
+                    } else {
+                        2 * k + 2
+                    };
+                }
+            }
+        }
+    }
+    // The query's leaf.
+    let mut k = 0;
+    while k < nodes && !tree[k].leaf {
+        k = if query[tree[k].feature] <= tree[k].threshold {
+            2 * k + 1
+        } else {
+            2 * k + 2
+        };
+    }
+    (node_of, k)
+}
+
+/// The upper end of the narrowest interval `[F⁻¹(beta), F⁻¹(1 − alpha + beta)]` of the
+/// weighted distribution `dist` (target, weight) over `betas` values of beta in
+/// `[0, alpha]`.
+fn narrowest_upper(dist: &mut [(f64, f64)], alpha: f64, betas: usize) -> f64 {
     dist.sort_by(|a, b| a.0.total_cmp(&b.0));
     let total: f64 = dist.iter().map(|d| d.1).sum();
     let quantile = |level: f64| {
         let goal = level * total;
         let mut acc = 0.0;
-        for &(v, w) in &dist {
+        for &(v, w) in dist.iter() {
             acc += w;
             if acc >= goal - 1e-12 * total {
                 return v;
@@ -206,11 +225,11 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
         dist[dist.len() - 1].0
     };
     let mut best = (f64::INFINITY, f64::INFINITY);
-    for b in 0..p.betas {
-        let beta = if p.betas == 1 {
+    for b in 0..betas {
+        let beta = if betas == 1 {
             0.0
         } else {
-            alpha * b as f64 / (p.betas - 1) as f64
+            alpha * b as f64 / (betas - 1) as f64
         };
         let (lo, hi) = (quantile(beta), quantile(1.0 - alpha + beta));
         if hi - lo < best.0 {
