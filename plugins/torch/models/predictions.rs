@@ -138,7 +138,6 @@ impl Table {
     }
 
     fn read_unguarded(path: &Path) -> PluginResult<Table> {
-        use arrow::array::{Array, Int64Array, UInt64Array};
         use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
         let file = std::fs::File::open(path)
             .map_err(|e| PluginError::io(format!("cannot open {}", path.display()), e))?;
@@ -149,35 +148,7 @@ impl Table {
             (Vec::new(), Vec::new(), Vec::new(), None);
         for batch in reader {
             let batch = batch.map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
-            let col = batch.column_by_name("sample_id").ok_or_else(|| {
-                bad(
-                    path,
-                    None,
-                    "no column `sample_id` (see the `predictions` schema)",
-                )
-            })?;
-            if col.null_count() > 0 {
-                return Err(bad(path, None, "`sample_id` has nulls"));
-            }
-            if let Some(a) = col.as_any().downcast_ref::<UInt64Array>() {
-                ids.extend(a.values().iter().copied());
-            } else if let Some(a) = col.as_any().downcast_ref::<Int64Array>() {
-                for (i, &v) in a.values().iter().enumerate() {
-                    let v = u64::try_from(v).map_err(|_| {
-                        bad(path, Some(ids.len() + i), format!("negative sample_id {v}"))
-                    })?;
-                    ids.push(v);
-                }
-            } else {
-                return Err(bad(
-                    path,
-                    None,
-                    format!(
-                        "column `sample_id` is {}, expected uint64 or int64",
-                        col.data_type()
-                    ),
-                ));
-            }
+            push_ids(path, &batch, &mut ids)?;
             probs.extend(list_column(path, &batch, "probs", true)?.unwrap_or_default());
             modes.extend(list_column(path, &batch, "modes", true)?.unwrap_or_default());
             if let Some(s) = list_column(path, &batch, "sigma", false)? {
@@ -243,6 +214,47 @@ impl Table {
             sigma,
         })
     }
+}
+
+/// Appends one batch's `sample_id` column (uint64, or int64 without negative values) to
+/// `ids`.
+fn push_ids(
+    path: &Path,
+    batch: &arrow::record_batch::RecordBatch,
+    ids: &mut Vec<u64>,
+) -> PluginResult<()> {
+    use arrow::array::{Array, Int64Array, UInt64Array};
+    let col = batch.column_by_name("sample_id").ok_or_else(|| {
+        bad(
+            path,
+            None,
+            "no column `sample_id` (see the `predictions` schema)",
+        )
+    })?;
+    if col.null_count() > 0 {
+        return Err(bad(path, None, "`sample_id` has nulls"));
+    }
+    if let Some(a) = col.as_any().downcast_ref::<UInt64Array>() {
+        ids.extend(a.values().iter().copied());
+    } else if let Some(a) = col.as_any().downcast_ref::<Int64Array>() {
+        // Rows are counted over the whole file: this batch starts at row `first`.
+        let first = ids.len();
+        for (i, &v) in a.values().iter().enumerate() {
+            let v = u64::try_from(v)
+                .map_err(|_| bad(path, Some(first + i), format!("negative sample_id {v}")))?;
+            ids.push(v);
+        }
+    } else {
+        return Err(bad(
+            path,
+            None,
+            format!(
+                "column `sample_id` is {}, expected uint64 or int64",
+                col.data_type()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 pub struct FromFile {
