@@ -25,6 +25,7 @@ pub use error::{PluginError, PluginResult, Problem, Problems};
 pub use params::{defaults, BuildCtx, Checker, Plugin, PluginSpec, Registered, Registry};
 pub use region::{Region, SampleView, Shape, StreamView};
 pub use traits::{
-    is_miss, BaseModel, Calibrator, Dataset, Estimator, GroupStream, OnlineEstimator, Score, Stage,
+    is_miss, run_grouped_by_step, BaseModel, Calibrator, Dataset, Estimator, GroupStream,
+    OnlineEstimator, Score, Stage,
 };
 pub use untrusted::catch_decoder_panic;

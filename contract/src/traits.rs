@@ -122,10 +122,26 @@ pub trait Calibrator: Send {
     }
     /// Feed a whole stream with its groups (`groups.len()` = `scores.len()`): append
     /// q_{t-1} for each step, then update. The default ignores the groups and is
-    /// [`Calibrator::run`]; calibrators that read groups override it with the loop
-    /// `threshold_in` / `update_in`.
+    /// [`Calibrator::run`]; calibrators that read groups override it with
+    /// [`run_grouped_by_step`].
     fn run_grouped(&mut self, scores: &[f64], _groups: GroupStream, thresholds: &mut Vec<f64>) {
         self.run(scores, thresholds)
+    }
+}
+
+/// The step loop of a group-reading calibrator's [`Calibrator::run_grouped`]: for each
+/// step, append q_{t-1} from `threshold_in`, then `update_in` with the step's groups.
+pub fn run_grouped_by_step<C: Calibrator + ?Sized>(
+    c: &mut C,
+    scores: &[f64],
+    groups: GroupStream,
+    thresholds: &mut Vec<f64>,
+) {
+    thresholds.reserve(scores.len());
+    for (t, &s) in scores.iter().enumerate() {
+        let g = groups.step(t);
+        thresholds.push(c.threshold_in(g));
+        c.update_in(s, g);
     }
 }
 

@@ -178,12 +178,7 @@ impl Calibrator for Mondrian {
         c.seen += 1;
     }
     fn run_grouped(&mut self, scores: &[f64], groups: GroupStream, thresholds: &mut Vec<f64>) {
-        thresholds.reserve(scores.len());
-        for (t, &s) in scores.iter().enumerate() {
-            let g = groups.step(t);
-            thresholds.push(self.threshold_in(g));
-            self.update_in(s, g);
-        }
+        cuqds_contract::run_grouped_by_step(self, scores, groups, thresholds)
     }
 }
 
