@@ -267,18 +267,36 @@ mod tests {
     use crate::estimators::residuals::magnitude;
     use proptest::prelude::*;
 
-    const GOLDEN_PAPER_SIGMA: u64 = 0x9323_f222_6336_5ae6;
-
-    fn fnv(values: &[f64]) -> u64 {
-        values.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| {
-            (h ^ v.to_bits()).wrapping_mul(0x100_0000_01b3)
-        })
-    }
+    /// The 50 sigmas of `paper_variant_sigma_is_pinned`, recorded on an AVX2 machine
+    /// (AMD EPYC, libtorch 2.13.0's default dispatch). Until 2026-12 the test pinned
+    /// an FNV hash of their bits, recorded on another machine; it failed on this one.
+    /// libtorch and MKL pick their kernels by CPU, and the last bits follow: on one
+    /// machine, `ATEN_CPU_CAPABILITY=default` and `MKL_CBWR=COMPATIBLE` moved these
+    /// values by at most 2e-15 relative. The test allows 1e-12, a thousand times that
+    /// and far below any change to the method.
+    #[rustfmt::skip]
+    const GOLDEN_PAPER_SIGMA: [f64; 50] = [
+        1.343241799316578, 1.524714218071063, 1.5313689256270298, 1.522639488330475,
+        1.328709534908943, 1.532044699844693, 1.5723806518900023, 1.3445373244555856,
+        1.5251876586997757, 1.5319670843182747, 1.5318922040314875, 1.530691965827194,
+        1.344181908177606, 1.344639281758946, 1.3445263428428142, 1.5224624475402282,
+        1.5299297141320407, 1.5237262612251166, 1.5316809908872673, 1.5300785104048884,
+        1.344189699416211, 1.328420059660076, 1.5318832695211435, 1.5251814454972952,
+        1.3443656723978556, 1.531902309742292, 1.3428914119463617, 1.344559572863852,
+        1.328215674416777, 1.328491423879476, 1.523418489794409, 1.5204239056175346,
+        1.5238862342678523, 1.5316786835421206, 1.3447302851932303, 1.5234187700044126,
+        1.3446144179226245, 1.3442402714491093, 1.3517364528935472, 1.3282513313311015,
+        1.3284746699593228, 1.524295009595365, 1.3277113393132245, 1.5249109354706867,
+        1.3286773474490026, 1.3419462420565527, 1.3284895906043408, 1.5309201297167676,
+        1.3325261706686193, 1.3283231727433837,
+    ];
+    const GOLDEN_TOLERANCE: f64 = 1e-12;
 
     /// `variant: paper` is the estimator as it was before the consistent variant was
-    /// added (issue 12): its post-hoc fit and sigma are pinned bit for bit.
+    /// added (issue 12): its post-hoc fit and sigma are pinned to the last bits that
+    /// the CPU's kernels leave alone (see [`GOLDEN_PAPER_SIGMA`]).
     #[test]
-    fn paper_variant_sigma_is_unchanged_bit_for_bit() {
+    fn paper_variant_sigma_is_pinned() {
         tch::set_num_threads(1);
         let (train, test) = (golden_data(600), golden_data(50));
         let paper = Params {
@@ -291,8 +309,18 @@ mod tests {
             .sigma(&test, &Stay.predict(&test).unwrap())
             .unwrap()
             .unwrap();
-        println!("golden {:#x} first {:?}", fnv(&s.values), &s.values[..3]);
-        assert_eq!(fnv(&s.values), GOLDEN_PAPER_SIGMA);
+        println!("paper sigma {:?}", &s.values);
+        assert_eq!(s.values.len(), GOLDEN_PAPER_SIGMA.len());
+        let worst = s
+            .values
+            .iter()
+            .zip(GOLDEN_PAPER_SIGMA)
+            .map(|(v, g)| (v - g).abs() / g)
+            .fold(0.0, f64::max);
+        assert!(
+            worst <= GOLDEN_TOLERANCE,
+            "paper sigma moved by {worst:e} relative (allowed {GOLDEN_TOLERANCE:e})"
+        );
     }
 
     fn consistent(per_step: bool, scale: bool) -> Params {
