@@ -378,6 +378,16 @@ pub trait TrainableModel: Send {
     /// Forward pass; `train` is true while training (models without train-only
     /// behaviour may ignore it).
     fn forward(&self, batch: &Batch, train: bool) -> PluginResult<Forward>;
+    /// Back-propagate `loss` (computed from this model's latest [`forward`]) into
+    /// the model's variables and whatever else it depends on. Default: autograd's
+    /// `loss.backward()`. A model whose layers compute part of their gradient by hand
+    /// (`gru`'s CPU recurrence) runs those stages here, after autograd's; the trainer
+    /// therefore calls this, never `loss.backward()` itself.
+    ///
+    /// [`forward`]: TrainableModel::forward
+    fn backward(&self, loss: &Tensor) {
+        loss.backward()
+    }
     /// L1 of the batch (`batch.future` is set). Default: [`multimodal_loss`].
     fn loss(&self, batch: &Batch, fwd: &Forward) -> PluginResult<Tensor> {
         let future = batch

@@ -545,7 +545,7 @@ impl Fit<'_, '_> {
                     loss: lv,
                 });
             }
-            opts.step(&l.total);
+            opts.step(&l.total, self.model);
             let w = chunk.len() as f64;
             sums.loss += lv * w;
             sums.l1 += l.l1 * w;

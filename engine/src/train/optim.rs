@@ -79,12 +79,13 @@ impl OptimiserSet {
         }
     }
 
-    /// One step on `loss`: zero the gradients, back-propagate, clip, step.
-    pub fn step(&mut self, loss: &Tensor) {
+    /// One step on `loss`: zero the gradients, back-propagate through the model
+    /// (`TrainableModel::backward`), clip, step.
+    pub fn step(&mut self, loss: &Tensor, model: &dyn TrainableModel) {
         for o in self.scheduled.iter_mut().chain(self.own.iter_mut()) {
             o.zero_grad();
         }
-        loss.backward();
+        model.backward(loss);
         clip_global_norm(&self.vars, self.grad_clip);
         for o in self.scheduled.iter_mut().chain(self.own.iter_mut()) {
             o.step();

@@ -24,11 +24,18 @@
 //! (`hidden: 64`, K = 6) it has **32,018** parameters (independent of L and J).
 //! Normalisation, anchors and the plugin scaffolding come from `network::Model`; the
 //! output stage is this file's own (`HEADS = false`, `decode`).
+//!
+//! Both GRUs are [`GruLayer`]s: on the CPU their recurrence and its backward are
+//! written by hand (the training bench measured 1.3–1.4× the samples/s of the same
+//! model on `at::gru` with autograd, see `gru_layer.rs` and docs/paper-matrix.md); on
+//! a GPU they run `at::gru`. The variables, their names and initial values are
+//! `nn::gru`'s, so the parameter count and a seed's initial weights are unchanged.
+use super::gru_layer::GruLayer;
 use super::nets;
 use super::network::{Dims, Input, Network, Shared};
 use cuqds_contract::{Checker, PluginResult};
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module, RNN};
+use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 crate::network_plugin!(Gru);
@@ -47,8 +54,8 @@ impl Default for Params {
 }
 
 pub struct Gru {
-    encoder: nn::GRU,
-    decoder: nn::GRU,
+    encoder: GruLayer,
+    decoder: GruLayer,
     init: nn::Linear,
     out: nn::Linear,
     logits: nn::Linear,
@@ -66,13 +73,9 @@ impl Network for Gru {
     }
     fn build(p: &Params, root: &nn::Path, dims: &Dims) -> (Self, i64) {
         let (h, k) = (p.hidden as i64, dims.modes as i64);
-        let cfg = nn::RNNConfig {
-            batch_first: true,
-            ..Default::default()
-        };
         let net = Gru {
-            encoder: nn::gru(root / "encoder", Dims::STEP_FEATURES, h, cfg),
-            decoder: nn::gru(root / "decoder", 3, h, cfg),
+            encoder: GruLayer::new(root / "encoder", Dims::STEP_FEATURES, h),
+            decoder: GruLayer::new(root / "decoder", 3, h),
             init: nn::linear(root / "init", h, h, Default::default()),
             out: nn::linear(root / "out", h, k * 2, nets::zero_init()),
             logits: nn::linear(root / "logits", h, k, Default::default()),
@@ -81,16 +84,14 @@ impl Network for Gru {
         (net, h)
     }
     fn encode(&self, x: &Input) -> Tensor {
-        // The state is built on the input's device (nn::GRU remembers the device it
-        // was created on, which is the CPU before the trainer moves the var store).
-        let zero = Tensor::zeros([1, x.len(), self.hidden], (Kind::Float, x.rel.device()));
-        let (_, state) = self.encoder.seq_init(&x.steps(), &nn::GRUState(zero));
-        state.value().squeeze_dim(0) // [B, h]
+        let zero = Tensor::zeros([x.len(), self.hidden], (Kind::Float, x.rel.device()));
+        // Each forward pass starts both layers' tapes anew (`true`).
+        self.encoder.forward(&x.steps(), &zero, true).select(1, -1) // [B, h]
     }
     fn decode(&self, enc: &Tensor, x: &Input, s: &Shared) -> PluginResult<(Tensor, Tensor)> {
         let (b, k) = (x.len(), s.dims.modes as i64);
         let logits = self.logits.forward(enc);
-        let s0 = nn::GRUState(self.init.forward(enc).tanh().unsqueeze(0));
+        let s0 = self.init.forward(enc).tanh();
         let j = s.dims.pred_len as i64;
         let dev = x.rel.device();
         // Decoder input per step: the (scaled) constant-velocity estimate and the
@@ -101,7 +102,7 @@ impl Network for Gru {
             .expand([b, j, 1], false);
         let gain = nets::velocity_gain(x.rel.size()[1]);
         let inp = Tensor::cat(&[(&v0 * gain).expand([b, j, 2], false), time], 2);
-        let (out, _) = self.decoder.seq_init(&inp, &s0); // [B, J, h]
+        let out = self.decoder.forward(&inp, &s0, true); // [B, J, h]
                                                          // at::linear (one fused addmm over the flattened [B·J, h] rows, as PyTorch's
                                                          // nn.Linear) rather than nn::Linear::forward (matmul, then a separate bias
                                                          // add and its own backward): the bench against PyTorch measured the
@@ -120,5 +121,10 @@ impl Network for Gru {
             + prior.offsets(&s.norm)
             + x.last.unsqueeze(1);
         Ok((pos, logits))
+    }
+    fn after_backward(&self) {
+        // The decoder's backward feeds the encoder's (through its initial state).
+        self.decoder.backward();
+        self.encoder.backward();
     }
 }

@@ -127,6 +127,9 @@ pub trait Network: Sized + Send + 'static {
     fn trains(_p: &Self::Params) -> bool {
         true
     }
+    /// The gradient stages the network computes by hand, run right after autograd's
+    /// `loss.backward()` (see `TrainableModel::backward`). Default: none.
+    fn after_backward(&self) {}
 }
 
 /// The parameters of a [`Model`]: the shared `modes` and the network's own.
@@ -300,6 +303,12 @@ impl<N: Network> TrainableModel for Model<N> {
             logits,
             encoding: Some(enc),
         })
+    }
+    fn backward(&self, loss: &Tensor) {
+        loss.backward();
+        if let Ok(layers) = self.core.net() {
+            layers.net.after_backward();
+        }
     }
     fn loss(&self, batch: &Batch, fwd: &Forward) -> PluginResult<Tensor> {
         let layers = self.core.net()?;
