@@ -9,6 +9,7 @@
 //! * SIGTERM during a run: exit 143, the complete cells are kept, `--resume` finishes.
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 const MATRIX: &str = "\
 name: faults
@@ -89,43 +90,73 @@ fn a_crash_after_any_write_resumes_to_the_uninterrupted_summary() {
     let o = run(&cfg, &full, false, None);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let want = std::fs::read(full.join("summary.json")).unwrap();
-    let mut crashes = 0;
-    for n in 1..200 {
-        let out = tmp.path().join(format!("n{n}/out"));
-        let o = run(&cfg, &out, false, Some(n));
-        if o.status.success() {
-            break; // fewer than n durable writes: every boundary was tried
+    // The write boundaries are independent runs (each in its own directory), tried by
+    // two workers: the first n at which a run no longer aborts is the end, and every
+    // n below it is a boundary that was crashed and resumed.
+    let next = AtomicUsize::new(1);
+    let end = AtomicUsize::new(usize::MAX);
+    let crashes = AtomicUsize::new(0);
+    std::thread::scope(|scope| {
+        for _ in 0..2 {
+            scope.spawn(|| loop {
+                let n = next.fetch_add(1, Ordering::SeqCst);
+                if n >= 200 || n >= end.load(Ordering::SeqCst) {
+                    return;
+                }
+                if crash_and_resume(&cfg, tmp.path(), n, &want) {
+                    crashes.fetch_add(1, Ordering::SeqCst);
+                } else {
+                    end.fetch_min(n, Ordering::SeqCst);
+                }
+            });
         }
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert!(
-            err.contains("aborting after writing"),
-            "run {n} failed otherwise: {err}"
-        );
-        crashes += 1;
-        let files = final_files(out.parent().unwrap());
-        assert!(
-            n < 2 || !files.is_empty(),
-            "write {n}: no file on disk at all"
-        );
-        for f in files {
-            assert_complete(&f);
-        }
-        let o = run(&cfg, &out, true, None);
-        assert!(
-            o.status.success(),
-            "resume after write {n}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let got = std::fs::read(out.join("summary.json")).unwrap();
-        assert!(
-            got == want,
-            "resume after write {n} gives another summary.json"
-        );
-    }
+    });
+    let end = end.into_inner();
+    let crashes = crashes.into_inner();
+    assert!(end < 200, "a run still aborted after 199 writes");
+    // Boundaries above the end may have been tried by the other worker and not
+    // aborted; every one below it must have.
+    assert_eq!(crashes, end - 1, "a run below write {end} did not abort");
     // config, 4 × (steps, result), training logs and cache files, 4 summaries and
     // tables, 2 × 2 plots: a run has more than 20 write boundaries.
     assert!(crashes > 20, "only {crashes} write boundaries were found");
     eprintln!("fault injection: {crashes} write boundaries, each crashed and resumed");
+}
+
+/// The run that aborts after its `n`-th durable write: false if it does not abort
+/// (fewer writes); otherwise checks the files it left and that `--resume` ends with
+/// `want`, and returns true.
+fn crash_and_resume(cfg: &Path, tmp: &Path, n: usize, want: &[u8]) -> bool {
+    let out = tmp.join(format!("n{n}/out"));
+    let o = run(cfg, &out, false, Some(n));
+    if o.status.success() {
+        return false;
+    }
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("aborting after writing"),
+        "run {n} failed otherwise: {err}"
+    );
+    let files = final_files(out.parent().unwrap());
+    assert!(
+        n < 2 || !files.is_empty(),
+        "write {n}: no file on disk at all"
+    );
+    for f in files {
+        assert_complete(&f);
+    }
+    let o = run(cfg, &out, true, None);
+    assert!(
+        o.status.success(),
+        "resume after write {n}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let got = std::fs::read(out.join("summary.json")).unwrap();
+    assert!(
+        got == want,
+        "resume after write {n} gives another summary.json"
+    );
+    true
 }
 
 /// Six cells, the spci ones slow: a run that can be interrupted between cells.
