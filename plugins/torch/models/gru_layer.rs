@@ -424,35 +424,58 @@ unsafe fn f32s_mut(t: &Tensor) -> &'static mut [f32] {
 /// vectorises (AVX2 where the CPU has it, chosen at run time; no FMA contraction, so
 /// both paths give the same bits).
 mod kernel {
-    /// One step forward for a batch: gates `[B, 3H]` (r, z, n) and the new state
-    /// `[B, H]` from the input and hidden projections `[B, 3H]` and the state `[B, H]`.
-    pub fn forward(
-        h: usize,
-        gi: &[f32],
-        gh: &[f32],
-        prev: &[f32],
-        gates: &mut [f32],
-        next: &mut [f32],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2.
-            return unsafe { forward_avx2(h, gi, gh, prev, gates, next) };
-        }
-        forward_impl(h, gi, gh, prev, gates, next)
+    /// `pub fn $name(args)`: `$imp(args)` compiled twice, for the baseline target and
+    /// with AVX2, and the AVX2 copy taken when the CPU has it (checked at run time;
+    /// `std` caches the answer).
+    macro_rules! dispatch {
+        ($(#[$doc:meta])* $name:ident => $imp:ident($($arg:ident: $ty:ty),* $(,)?)) => {
+            $(#[$doc])*
+            #[allow(clippy::too_many_arguments)]
+            pub fn $name($($arg: $ty),*) {
+                #[cfg(target_arch = "x86_64")]
+                if std::is_x86_feature_detected!("avx2") {
+                    #[target_feature(enable = "avx2")]
+                    #[allow(clippy::too_many_arguments)]
+                    unsafe fn avx2($($arg: $ty),*) {
+                        $imp($($arg),*)
+                    }
+                    // SAFETY: the CPU has AVX2.
+                    return unsafe { avx2($($arg),*) };
+                }
+                $imp($($arg),*)
+            }
+        };
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn forward_avx2(
-        h: usize,
-        gi: &[f32],
-        gh: &[f32],
-        prev: &[f32],
-        gates: &mut [f32],
-        next: &mut [f32],
-    ) {
-        forward_impl(h, gi, gh, prev, gates, next)
+    dispatch! {
+        /// One step forward for a batch: gates `[B, 3H]` (r, z, n) and the new state
+        /// `[B, H]` from the input and hidden projections `[B, 3H]` and the state `[B, H]`.
+        forward => forward_impl(
+            h: usize,
+            gi: &[f32],
+            gh: &[f32],
+            prev: &[f32],
+            gates: &mut [f32],
+            next: &mut [f32],
+        )
+    }
+
+    dispatch! {
+        /// One step backward for a batch. `dout` is dL/d(output of this step) and `dh`
+        /// the gradient carried from the step after it; writes the gradients of the input
+        /// and hidden pre-activations (`[B, 3H]` each) and dL/dh through the `z ⊙ h` path
+        /// (`direct`); the caller adds the path through W_hh.
+        backward => backward_impl(
+            h: usize,
+            dout: &[f32],
+            dh: &[f32],
+            gates: &[f32],
+            gh: &[f32],
+            prev: &[f32],
+            dgi: &mut [f32],
+            dgh: &mut [f32],
+            direct: &mut [f32],
+        )
     }
 
     #[inline(always)]
@@ -488,47 +511,6 @@ mod kernel {
                 hn[j] = (hp[j] - n) * z + n;
             }
         }
-    }
-
-    /// One step backward for a batch. `dout` is dL/d(output of this step) and `dh`
-    /// the gradient carried from the step after it; writes the gradients of the input
-    /// and hidden pre-activations (`[B, 3H]` each) and dL/dh through the `z ⊙ h` path
-    /// (`direct`); the caller adds the path through W_hh.
-    #[allow(clippy::too_many_arguments)]
-    pub fn backward(
-        h: usize,
-        dout: &[f32],
-        dh: &[f32],
-        gates: &[f32],
-        gh: &[f32],
-        prev: &[f32],
-        dgi: &mut [f32],
-        dgh: &mut [f32],
-        direct: &mut [f32],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2.
-            return unsafe { backward_avx2(h, dout, dh, gates, gh, prev, dgi, dgh, direct) };
-        }
-        backward_impl(h, dout, dh, gates, gh, prev, dgi, dgh, direct)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn backward_avx2(
-        h: usize,
-        dout: &[f32],
-        dh: &[f32],
-        gates: &[f32],
-        gh: &[f32],
-        prev: &[f32],
-        dgi: &mut [f32],
-        dgh: &mut [f32],
-        direct: &mut [f32],
-    ) {
-        backward_impl(h, dout, dh, gates, gh, prev, dgi, dgh, direct)
     }
 
     #[inline(always)]
