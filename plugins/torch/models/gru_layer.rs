@@ -211,88 +211,13 @@ impl GruLayer {
         }
     }
 
+    /// One tape: the reverse walk over the steps, the weight gradients, then the
+    /// gradients handed to autograd.
     fn backward_one(&self, tp: &Tape) {
-        let (t, b, h) = (tp.out.size()[0], tp.out.size()[1], self.hidden);
-        let i = tp.xt.size()[1];
         let mut pairs: Vec<(Tensor, Tensor)> = Vec::new();
         tch::no_grad(|| {
-            let opts = (Kind::Float, Device::Cpu);
-            let g = tp.out.grad();
-            let dout = if g.defined() {
-                g.contiguous()
-            } else {
-                Tensor::zeros([t, b, h], opts)
-            };
-            let dgi = Tensor::empty([t, b, 3 * h], opts);
-            let dgh = Tensor::empty([t, b, 3 * h], opts);
-            let (dh, spare) = (Tensor::zeros([b, h], opts), Tensor::empty([b, h], opts));
-            let grads = [
-                Tensor::empty([3 * h, i], opts),
-                Tensor::empty([3 * h, h], opts),
-                Tensor::empty([3 * h], opts),
-                Tensor::empty([3 * h], opts),
-            ];
-            let w = self.contiguous_weights();
-            let (b, t, i, h) = (b as usize, t as usize, i as usize, h as usize);
-            // SAFETY: as in `forward`.
-            unsafe {
-                let w_hh = f32s(&w[1]);
-                let (dgi_all, dgh_all) = (f32s_mut(&dgi), f32s_mut(&dgh));
-                let (dout, gates, gh, hs) =
-                    (f32s(&dout), f32s(&tp.gates), f32s(&tp.gh), f32s(&tp.hs));
-                let (mut dh, mut spare) = (f32s_mut(&dh), f32s_mut(&spare));
-                let (row, step) = (b * h, b * 3 * h);
-                for s in (0..t).rev() {
-                    let (dgi, dgh) = (
-                        &mut dgi_all[s * step..(s + 1) * step],
-                        &mut dgh_all[s * step..(s + 1) * step],
-                    );
-                    kernel::backward(
-                        h,
-                        &dout[s * row..(s + 1) * row],
-                        dh,
-                        &gates[s * step..(s + 1) * step],
-                        &gh[s * step..(s + 1) * step],
-                        &hs[s * row..(s + 1) * row],
-                        dgi,
-                        dgh,
-                        spare,
-                    );
-                    // dh(s − 1) = (z ⊙ dh, in `spare`) + dgh W_hh.
-                    gemm(b, 3 * h, h, dgh, (3 * h, 1), w_hh, (h, 1), 1.0, spare);
-                    std::mem::swap(&mut dh, &mut spare);
-                }
-                // The weight gradients over all T·B rows at once: dW = dG^T [x | h].
-                let (rows, g3) = (t * b, 3 * h);
-                let [dw_ih, dw_hh, db_ih, db_hh] = &grads;
-                gemm(
-                    g3,
-                    rows,
-                    i,
-                    dgi_all,
-                    (1, g3),
-                    f32s(&tp.xt),
-                    (i, 1),
-                    0.0,
-                    f32s_mut(dw_ih),
-                );
-                gemm(
-                    g3,
-                    rows,
-                    h,
-                    dgh_all,
-                    (1, g3),
-                    &hs[..rows * h],
-                    (h, 1),
-                    0.0,
-                    f32s_mut(dw_hh),
-                );
-                column_sums(dgi_all, g3, f32s_mut(db_ih));
-                column_sums(dgh_all, g3, f32s_mut(db_hh));
-            }
-            // Each step swapped the two buffers: after an odd number of steps dL/dh0 is
-            // in `spare`'s tensor.
-            let dh0 = if t % 2 == 1 { spare } else { dh };
+            let (dgi, dgh, dh0) = self.reverse_steps(tp);
+            let grads = self.weight_gradients(tp, &dgi, &dgh);
             for (v, g) in self.weights().into_iter().zip(grads) {
                 if v.requires_grad() {
                     pairs.push((v.shallow_clone(), g));
@@ -302,10 +227,11 @@ impl GruLayer {
                 pairs.push((tp.h0.shallow_clone(), dh0.reshape(tp.h0.size())));
             }
             if tp.x.requires_grad() {
+                let (t, b) = (tp.out.size()[0], tp.out.size()[1]);
                 let dx = dgi
-                    .view([(t * b) as i64, -1])
-                    .mm(&w[0])
-                    .view([t as i64, b as i64, -1])
+                    .view([t * b, -1])
+                    .mm(&self.w_ih)
+                    .view([t, b, -1])
                     .transpose(0, 1);
                 pairs.push((tp.x.shallow_clone(), dx));
             }
@@ -320,6 +246,93 @@ impl GruLayer {
             .reduce(|a, c| a + c)
             .expect("non-empty");
         surrogate.backward();
+    }
+
+    /// The steps in reverse: the gradients of the input and hidden pre-activations
+    /// (`[T, B, 3H]` each) and dL/dh0 (`[B, H]`), from the output leaf's gradient.
+    fn reverse_steps(&self, tp: &Tape) -> (Tensor, Tensor, Tensor) {
+        let (t, b, h) = (tp.out.size()[0], tp.out.size()[1], self.hidden);
+        let opts = (Kind::Float, Device::Cpu);
+        let g = tp.out.grad();
+        let dout = if g.defined() {
+            g.contiguous()
+        } else {
+            Tensor::zeros([t, b, h], opts)
+        };
+        let dgi = Tensor::empty([t, b, 3 * h], opts);
+        let dgh = Tensor::empty([t, b, 3 * h], opts);
+        let (dh, spare) = (Tensor::zeros([b, h], opts), Tensor::empty([b, h], opts));
+        let w_hh = self.w_hh.detach().contiguous();
+        let (b, t, h) = (b as usize, t as usize, h as usize);
+        // SAFETY: as in `forward`.
+        unsafe {
+            let w_hh = f32s(&w_hh);
+            let (dgi_all, dgh_all) = (f32s_mut(&dgi), f32s_mut(&dgh));
+            let (dout, gates, gh, hs) = (f32s(&dout), f32s(&tp.gates), f32s(&tp.gh), f32s(&tp.hs));
+            let (mut dh, mut spare) = (f32s_mut(&dh), f32s_mut(&spare));
+            let (row, step) = (b * h, b * 3 * h);
+            for s in (0..t).rev() {
+                let dgh = &mut dgh_all[s * step..(s + 1) * step];
+                kernel::backward(
+                    h,
+                    &dout[s * row..(s + 1) * row],
+                    dh,
+                    &gates[s * step..(s + 1) * step],
+                    &gh[s * step..(s + 1) * step],
+                    &hs[s * row..(s + 1) * row],
+                    &mut dgi_all[s * step..(s + 1) * step],
+                    dgh,
+                    spare,
+                );
+                // dh(s − 1) = (z ⊙ dh, in `spare`) + dgh W_hh.
+                gemm(b, 3 * h, h, dgh, (3 * h, 1), w_hh, (h, 1), 1.0, spare);
+                std::mem::swap(&mut dh, &mut spare);
+            }
+        }
+        // Each step swapped the two buffers: after an odd number of steps dL/dh0 is in
+        // `spare`'s tensor.
+        let dh0 = if t % 2 == 1 { spare } else { dh };
+        (dgi, dgh, dh0)
+    }
+
+    /// dW_ih, dW_hh, db_ih, db_hh: one product each over all T·B rows
+    /// (dW = dG^T [x | h]) and the column sums of the pre-activation gradients.
+    fn weight_gradients(&self, tp: &Tape, dgi: &Tensor, dgh: &Tensor) -> [Tensor; 4] {
+        let (h, i) = (self.hidden, tp.xt.size()[1]);
+        let opts = (Kind::Float, Device::Cpu);
+        let grads = [
+            Tensor::empty([3 * h, i], opts),
+            Tensor::empty([3 * h, h], opts),
+            Tensor::empty([3 * h], opts),
+            Tensor::empty([3 * h], opts),
+        ];
+        let (rows, g3, h, i) = (
+            tp.xt.size()[0] as usize,
+            3 * h as usize,
+            h as usize,
+            i as usize,
+        );
+        // SAFETY: as in `forward`.
+        unsafe {
+            let (dgi, dgh) = (f32s(dgi), f32s(dgh));
+            let [dw_ih, dw_hh, db_ih, db_hh] = &grads;
+            let (x, prev) = (f32s(&tp.xt), &f32s(&tp.hs)[..rows * h]);
+            gemm(g3, rows, i, dgi, (1, g3), x, (i, 1), 0.0, f32s_mut(dw_ih));
+            gemm(
+                g3,
+                rows,
+                h,
+                dgh,
+                (1, g3),
+                prev,
+                (h, 1),
+                0.0,
+                f32s_mut(dw_hh),
+            );
+            column_sums(dgi, g3, f32s_mut(db_ih));
+            column_sums(dgh, g3, f32s_mut(db_hh));
+        }
+        grads
     }
 }
 
