@@ -7,13 +7,20 @@
 //! Here, on the CPU, the whole recurrence runs on the tensors' memory, outside
 //! autograd, in f32 as before:
 //!
-//! * **forward** projects the inputs of all T steps with one matrix product; per step,
-//!   one product gives the hidden projection and one fused loop (`kernel`) the gates
-//!   and the new state.
-//! * **backward** ([`GruLayer::backward`]) walks the steps in reverse with one fused
-//!   loop and one product (dh ← z ⊙ dh + dgates·W_hh) per step, then forms the weight
-//!   gradients with one product each over all T·B rows, and the bias gradients as
-//!   column sums.
+//! * **forward**, per step: two matrix products give the input and hidden projections
+//!   (into buffers of one step, which stay in the cache) and one fused loop (`kernel`)
+//!   the gates and the new state. The tape keeps what the backward reads: the states,
+//!   the gates and the n part of the hidden projection; nothing when no backward
+//!   will run.
+//! * **backward** ([`GruLayer::backward`]) walks the steps in reverse: one fused loop
+//!   gives the gradients of the step's pre-activations, one product carries dh back
+//!   (dh ← z ⊙ dh + dgates·W_hh), two products and two column sums add the step's
+//!   share of the weight and bias gradients while those gradients are in the cache.
+//!
+//! Keeping the per-step buffers in the cache matters more than the products here: at
+//! batch 512 a `[T, B, 3H]` tensor is 12 MB, and the first version, which wrote the
+//! input projections and the pre-activation gradients of all steps out and read them
+//! back, spent much of a step waiting for memory (measured in docs/paper-matrix.md).
 //!
 //! The products are `matrixmultiply`'s sgemm (single-threaded, AVX2/FMA chosen at run
 //! time). On the 2-core AMD sandbox, with one libtorch thread, MKL took 8.6 ms for the
@@ -76,8 +83,8 @@ struct Tape {
     hs: Tensor,
     /// `[T, B, 3H]` the gates r, z, n.
     gates: Tensor,
-    /// `[T, B, 3H]` W_hh h + b_hh (its n part enters the backward).
-    gh: Tensor,
+    /// `[T, B, H]` the n part of W_hh h + b_hh (the only part the backward needs).
+    ghn: Tensor,
     /// `[T, B, H]` the leaf the caller's graph starts from.
     out: Tensor,
 }
@@ -137,9 +144,17 @@ impl GruLayer {
             let xt = x.detach().transpose(0, 1).contiguous().view([t * b, i]);
             let hs = Tensor::empty([t + 1, b, h], opts);
             hs.get(0).copy_(&h0.detach().reshape([b, h]));
-            let gi = Tensor::empty([t * b, 3 * h], opts);
-            let gh = Tensor::empty([t, b, 3 * h], opts);
-            let gates = Tensor::empty([t, b, 3 * h], opts);
+            // Per step, the projections go to buffers of one step, which stay in the
+            // cache. Only what the backward reads is kept for all T steps, and only
+            // when it will run; otherwise the gates and W_hn h + b_hn of a step are
+            // written over by the next.
+            let steps = if record { t } else { 1 };
+            let gates = Tensor::empty([steps, b, 3 * h], opts);
+            let ghn = Tensor::empty([steps, b, h], opts);
+            let (gi, gh) = (
+                Tensor::empty([b, 3 * h], opts),
+                Tensor::empty([b, 3 * h], opts),
+            );
             let w = self.contiguous_weights();
             let (b, t, i, h) = (b as usize, t as usize, i as usize, h as usize);
             // SAFETY: every tensor here is contiguous f32 on the CPU, owned by this
@@ -148,26 +163,30 @@ impl GruLayer {
             unsafe {
                 let (w_ih, w_hh) = (f32s(&w[0]), f32s(&w[1]));
                 let (b_ih, b_hh) = (f32s(&w[2]), f32s(&w[3]));
-                let (gi, gh, gates, hs) = (
+                let (gi, gh, gates, ghn, hs) = (
                     f32s_mut(&gi),
                     f32s_mut(&gh),
                     f32s_mut(&gates),
+                    f32s_mut(&ghn),
                     f32s_mut(&hs),
                 );
-                // All T input projections at once: gi = x W_ih^T + b_ih.
-                gemm_bias(t * b, i, 3 * h, f32s(&xt), (i, 1), w_ih, (1, i), b_ih, gi);
+                let xt = f32s(&xt);
                 let (row, step) = (b * h, b * 3 * h);
                 for s in 0..t {
                     let (done, next) = hs.split_at_mut((s + 1) * row);
                     let prev = &done[s * row..];
-                    let ghs = &mut gh[s * step..(s + 1) * step];
-                    gemm_bias(b, h, 3 * h, prev, (h, 1), w_hh, (1, h), b_hh, ghs);
+                    // gi = x_s W_ih^T + b_ih, gh = h W_hh^T + b_hh.
+                    let x = &xt[s * b * i..];
+                    gemm_bias(b, i, 3 * h, x, (i, 1), w_ih, (1, i), b_ih, gi);
+                    gemm_bias(b, h, 3 * h, prev, (h, 1), w_hh, (1, h), b_hh, gh);
+                    let k = if record { s } else { 0 };
                     kernel::forward(
                         h,
-                        &gi[s * step..(s + 1) * step],
-                        ghs,
+                        gi,
+                        gh,
                         prev,
-                        &mut gates[s * step..(s + 1) * step],
+                        &mut gates[k * step..(k + 1) * step],
+                        &mut ghn[k * row..(k + 1) * row],
                         &mut next[..row],
                     );
                 }
@@ -181,7 +200,7 @@ impl GruLayer {
                     xt,
                     hs,
                     gates,
-                    gh,
+                    ghn,
                     out,
                 }
             });
@@ -211,13 +230,13 @@ impl GruLayer {
         }
     }
 
-    /// One tape: the reverse walk over the steps, the weight gradients, then the
+    /// One tape: the reverse walk over the steps with the weight gradients, then the
     /// gradients handed to autograd.
     fn backward_one(&self, tp: &Tape) {
         let mut pairs: Vec<(Tensor, Tensor)> = Vec::new();
         tch::no_grad(|| {
-            let (dgi, dgh, dh0) = self.reverse_steps(tp);
-            let grads = self.weight_gradients(tp, &dgi, &dgh);
+            let wants_dx = tp.x.requires_grad();
+            let (grads, dh0, dgi) = self.reverse_steps(tp, wants_dx);
             for (v, g) in self.weights().into_iter().zip(grads) {
                 if v.requires_grad() {
                     pairs.push((v.shallow_clone(), g));
@@ -226,7 +245,7 @@ impl GruLayer {
             if tp.h0.requires_grad() {
                 pairs.push((tp.h0.shallow_clone(), dh0.reshape(tp.h0.size())));
             }
-            if tp.x.requires_grad() {
+            if let Some(dgi) = dgi {
                 let (t, b) = (tp.out.size()[0], tp.out.size()[1]);
                 let dx = dgi
                     .view([t * b, -1])
@@ -248,10 +267,17 @@ impl GruLayer {
         surrogate.backward();
     }
 
-    /// The steps in reverse: the gradients of the input and hidden pre-activations
-    /// (`[T, B, 3H]` each) and dL/dh0 (`[B, H]`), from the output leaf's gradient.
-    fn reverse_steps(&self, tp: &Tape) -> (Tensor, Tensor, Tensor) {
+    /// The steps in reverse, from the output leaf's gradient: dW_ih, dW_hh, db_ih,
+    /// db_hh (accumulated step by step), dL/dh0 (`[B, H]`) and, when x needs a
+    /// gradient, the input pre-activations' gradients of all steps (`[T, B, 3H]`).
+    ///
+    /// Per step: one fused loop gives the gradients of the input and hidden
+    /// pre-activations; one product carries dh back (dh ← z ⊙ dh + dgh·W_hh) and two
+    /// add the step's share of the weight gradients (dW += dG^T [x | h]), while dG is
+    /// still in the cache, so no `[T, B, 3H]` gradient is written out.
+    fn reverse_steps(&self, tp: &Tape, keep_dgi: bool) -> ([Tensor; 4], Tensor, Option<Tensor>) {
         let (t, b, h) = (tp.out.size()[0], tp.out.size()[1], self.hidden);
+        let i = tp.xt.size()[1];
         let opts = (Kind::Float, Device::Cpu);
         let g = tp.out.grad();
         let dout = if g.defined() {
@@ -259,80 +285,55 @@ impl GruLayer {
         } else {
             Tensor::zeros([t, b, h], opts)
         };
-        let dgi = Tensor::empty([t, b, 3 * h], opts);
-        let dgh = Tensor::empty([t, b, 3 * h], opts);
+        let grads = [
+            Tensor::zeros([3 * h, i], opts),
+            Tensor::zeros([3 * h, h], opts),
+            Tensor::zeros([3 * h], opts),
+            Tensor::zeros([3 * h], opts),
+        ];
+        let dgi = Tensor::empty([if keep_dgi { t } else { 1 }, b, 3 * h], opts);
+        let dgh = Tensor::empty([b, 3 * h], opts);
         let (dh, spare) = (Tensor::zeros([b, h], opts), Tensor::empty([b, h], opts));
         let w_hh = self.w_hh.detach().contiguous();
-        let (b, t, h) = (b as usize, t as usize, h as usize);
+        let (b, t, h, i) = (b as usize, t as usize, h as usize, i as usize);
         // SAFETY: as in `forward`.
         unsafe {
             let w_hh = f32s(&w_hh);
-            let (dgi_all, dgh_all) = (f32s_mut(&dgi), f32s_mut(&dgh));
-            let (dout, gates, gh, hs) = (f32s(&dout), f32s(&tp.gates), f32s(&tp.gh), f32s(&tp.hs));
+            let (dgi_all, dgh) = (f32s_mut(&dgi), f32s_mut(&dgh));
+            let (dout, gates, ghn) = (f32s(&dout), f32s(&tp.gates), f32s(&tp.ghn));
+            let (hs, xt) = (f32s(&tp.hs), f32s(&tp.xt));
+            let [dw_ih, dw_hh, db_ih, db_hh] = grads.each_ref().map(|g| f32s_mut(g));
             let (mut dh, mut spare) = (f32s_mut(&dh), f32s_mut(&spare));
             let (row, step) = (b * h, b * 3 * h);
             for s in (0..t).rev() {
-                let dgh = &mut dgh_all[s * step..(s + 1) * step];
+                let k = if keep_dgi { s } else { 0 };
+                let dgi = &mut dgi_all[k * step..(k + 1) * step];
+                let prev = &hs[s * row..(s + 1) * row];
                 kernel::backward(
                     h,
                     &dout[s * row..(s + 1) * row],
                     dh,
                     &gates[s * step..(s + 1) * step],
-                    &gh[s * step..(s + 1) * step],
-                    &hs[s * row..(s + 1) * row],
-                    &mut dgi_all[s * step..(s + 1) * step],
+                    &ghn[s * row..(s + 1) * row],
+                    prev,
+                    dgi,
                     dgh,
                     spare,
                 );
                 // dh(s − 1) = (z ⊙ dh, in `spare`) + dgh W_hh.
                 gemm(b, 3 * h, h, dgh, (3 * h, 1), w_hh, (h, 1), 1.0, spare);
                 std::mem::swap(&mut dh, &mut spare);
+                let x = &xt[s * b * i..(s + 1) * b * i];
+                gemm(3 * h, b, i, dgi, (1, 3 * h), x, (i, 1), 1.0, dw_ih);
+                gemm(3 * h, b, h, dgh, (1, 3 * h), prev, (h, 1), 1.0, dw_hh);
+                add_column_sums(dgi, 3 * h, db_ih);
+                add_column_sums(dgh, 3 * h, db_hh);
             }
         }
         // Each step swapped the two buffers: after an odd number of steps dL/dh0 is in
         // `spare`'s tensor.
         let dh0 = if t % 2 == 1 { spare } else { dh };
-        (dgi, dgh, dh0)
-    }
-
-    /// dW_ih, dW_hh, db_ih, db_hh: one product each over all T·B rows
-    /// (dW = dG^T [x | h]) and the column sums of the pre-activation gradients.
-    fn weight_gradients(&self, tp: &Tape, dgi: &Tensor, dgh: &Tensor) -> [Tensor; 4] {
-        let (h, i) = (self.hidden, tp.xt.size()[1]);
-        let opts = (Kind::Float, Device::Cpu);
-        let grads = [
-            Tensor::empty([3 * h, i], opts),
-            Tensor::empty([3 * h, h], opts),
-            Tensor::empty([3 * h], opts),
-            Tensor::empty([3 * h], opts),
-        ];
-        let (rows, g3, h, i) = (
-            tp.xt.size()[0] as usize,
-            3 * h as usize,
-            h as usize,
-            i as usize,
-        );
-        // SAFETY: as in `forward`.
-        unsafe {
-            let (dgi, dgh) = (f32s(dgi), f32s(dgh));
-            let [dw_ih, dw_hh, db_ih, db_hh] = &grads;
-            let (x, prev) = (f32s(&tp.xt), &f32s(&tp.hs)[..rows * h]);
-            gemm(g3, rows, i, dgi, (1, g3), x, (i, 1), 0.0, f32s_mut(dw_ih));
-            gemm(
-                g3,
-                rows,
-                h,
-                dgh,
-                (1, g3),
-                prev,
-                (h, 1),
-                0.0,
-                f32s_mut(dw_hh),
-            );
-            column_sums(dgi, g3, f32s_mut(db_ih));
-            column_sums(dgh, g3, f32s_mut(db_hh));
-        }
-        grads
+        (grads, dh0, keep_dgi.then_some(dgi))
     }
 }
 
@@ -400,10 +401,9 @@ fn gemm_bias(
     gemm(m, k, n, a, sa, b, sb, 1.0, c);
 }
 
-/// The sums over the rows of a row-major `[rows, n]` matrix.
-fn column_sums(a: &[f32], n: usize, out: &mut [f32]) {
+/// Adds the sums over the rows of a row-major `[rows, n]` matrix to `out`.
+fn add_column_sums(a: &[f32], n: usize, out: &mut [f32]) {
     let out = &mut out[..n];
-    out.fill(0.0);
     for row in a.chunks_exact(n) {
         for (o, v) in out.iter_mut().zip(row) {
             *o += v;
@@ -461,14 +461,16 @@ mod kernel {
     }
 
     dispatch! {
-        /// One step forward for a batch: gates `[B, 3H]` (r, z, n) and the new state
-        /// `[B, H]` from the input and hidden projections `[B, 3H]` and the state `[B, H]`.
+        /// One step forward for a batch: gates `[B, 3H]` (r, z, n), the n part of the
+        /// hidden projection `[B, H]` (for the backward) and the new state `[B, H]`
+        /// from the input and hidden projections `[B, 3H]` and the state `[B, H]`.
         forward => forward_impl(
             h: usize,
             gi: &[f32],
             gh: &[f32],
             prev: &[f32],
             gates: &mut [f32],
+            ghn: &mut [f32],
             next: &mut [f32],
         )
     }
@@ -483,7 +485,7 @@ mod kernel {
             dout: &[f32],
             dh: &[f32],
             gates: &[f32],
-            gh: &[f32],
+            ghn: &[f32],
             prev: &[f32],
             dgi: &mut [f32],
             dgh: &mut [f32],
@@ -498,6 +500,7 @@ mod kernel {
         gh: &[f32],
         prev: &[f32],
         gates: &mut [f32],
+        ghn: &mut [f32],
         next: &mut [f32],
     ) {
         let rows = gi
@@ -505,13 +508,15 @@ mod kernel {
             .zip(gh.chunks_exact(3 * h))
             .zip(prev.chunks_exact(h))
             .zip(gates.chunks_exact_mut(3 * h))
+            .zip(ghn.chunks_exact_mut(h))
             .zip(next.chunks_exact_mut(h));
-        for ((((gi, gh), hp), g), hn) in rows {
+        for (((((gi, gh), hp), g), gn_h), hn) in rows {
             // Every slice cut to exactly h, so that the loop has no bounds checks and
             // vectorises.
             let (gr, rest) = g.split_at_mut(h);
             let (gz, gn) = rest.split_at_mut(h);
             let (gz, gn, hp, hn) = (&mut gz[..h], &mut gn[..h], &hp[..h], &mut hn[..h]);
+            let gn_h = &mut gn_h[..h];
             let (ir, iz, inn) = (&gi[..h], &gi[h..2 * h], &gi[2 * h..3 * h]);
             let (hr, hz, hh) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
             for j in 0..h {
@@ -521,6 +526,7 @@ mod kernel {
                 gr[j] = r;
                 gz[j] = z;
                 gn[j] = n;
+                gn_h[j] = hh[j];
                 hn[j] = (hp[j] - n) * z + n;
             }
         }
@@ -533,7 +539,7 @@ mod kernel {
         dout: &[f32],
         dh: &[f32],
         gates: &[f32],
-        gh: &[f32],
+        ghn: &[f32],
         prev: &[f32],
         dgi: &mut [f32],
         dgh: &mut [f32],
@@ -543,14 +549,14 @@ mod kernel {
             .chunks_exact(h)
             .zip(dh.chunks_exact(h))
             .zip(gates.chunks_exact(3 * h))
-            .zip(gh.chunks_exact(3 * h))
+            .zip(ghn.chunks_exact(h))
             .zip(prev.chunks_exact(h))
             .zip(dgi.chunks_exact_mut(3 * h))
             .zip(dgh.chunks_exact_mut(3 * h))
             .zip(direct.chunks_exact_mut(h));
         for (((((((dout, dh), g), gh), hp), dgi), dgh), dir) in rows {
             let (r, z, n) = (&g[..h], &g[h..2 * h], &g[2 * h..3 * h]);
-            let (hh, dout, dh, hp) = (&gh[2 * h..3 * h], &dout[..h], &dh[..h], &hp[..h]);
+            let (hh, dout, dh, hp) = (&gh[..h], &dout[..h], &dh[..h], &hp[..h]);
             let (di_r, rest) = dgi.split_at_mut(h);
             let (di_z, di_n) = rest.split_at_mut(h);
             let (dh_r, rest) = dgh.split_at_mut(h);
