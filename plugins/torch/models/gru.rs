@@ -26,10 +26,11 @@
 //! output stage is this file's own (`HEADS = false`, `decode`).
 //!
 //! Both GRUs are [`GruLayer`]s: on the CPU their recurrence and its backward are
-//! written by hand (the training bench measured 1.3–1.4× the samples/s of the same
-//! model on `at::gru` with autograd, see `gru_layer.rs` and docs/paper-matrix.md); on
-//! a GPU they run `at::gru`. The variables, their names and initial values are
-//! `nn::gru`'s, so the parameter count and a seed's initial weights are unchanged.
+//! written by hand (the training bench measured about 1.7× PyTorch's samples/s for the
+//! same model, where `at::gru` with autograd gave 1.0; see `gru_layer.rs` and
+//! docs/paper-matrix.md); on a GPU they run `at::gru`. The variables, their names and
+//! initial values are `nn::gru`'s, so the parameter count and a seed's initial weights
+//! are unchanged.
 use super::gru_layer::GruLayer;
 use super::nets;
 use super::network::{Dims, Input, Network, Shared};

@@ -27,7 +27,7 @@
 //! input-weight gradient (`[3H, T·B] × [T·B, 3]`, T·B = 7,680) and 12 ms for the
 //! hidden-weight one, against 1.2 ms and 6.0 ms here; the per-step products cost the
 //! same in both (about 0.2 ms at B = 256, H = 64). For B = 256, T = 30, H = 64 the
-//! layer's forward + backward took 36 ms against `at::gru`'s 51 ms; per step, σ, tanh
+//! first version's forward + backward took 36 ms against `at::gru`'s 51 ms; per step, σ, tanh
 //! and the state update are one pass instead of a dozen kernels and their backward
 //! nodes.
 //!
