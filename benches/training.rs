@@ -120,8 +120,6 @@ fn torch_run(model: &str, train: usize, epochs: usize, threads: usize) -> Result
 }
 
 fn main() {
-    // As the `cuqds-engine` binary: the trainer measured as it runs there.
-    cuqds_engine::torch::tune_allocator();
     let threads: Vec<usize> = std::env::var("CUQDS_BENCH_THREADS")
         .unwrap_or_else(|_| "1,2".into())
         .split(',')

@@ -1,6 +1,5 @@
 //! `cuqds-engine`: the `cuqds` command line with the libtorch backend. The `cuqds`
 //! launcher starts it for the verbs that need a model; it runs every verb.
 fn main() -> std::process::ExitCode {
-    cuqds_engine::torch::tune_allocator();
     cuqds::cli::main_with(Some(&cuqds_engine::TorchBackend))
 }
