@@ -17,10 +17,10 @@
 //!   (dh ← z ⊙ dh + dgates·W_hh), two products and two column sums add the step's
 //!   share of the weight and bias gradients while those gradients are in the cache.
 //!
-//! Keeping the per-step buffers in the cache matters more than the products here: at
-//! batch 512 a `[T, B, 3H]` tensor is 12 MB, and the first version, which wrote the
-//! input projections and the pre-activation gradients of all steps out and read them
-//! back, spent much of a step waiting for memory (measured in docs/paper-matrix.md).
+//! At batch 512 a `[T, B, 3H]` tensor is 12 MB. The first version wrote the input
+//! projections and the pre-activation gradients of all steps to such tensors and read
+//! them back; keeping them to one step, in the cache, made a `gru` training epoch about
+//! 10 % faster (docs/paper-matrix.md).
 //!
 //! The products are `matrixmultiply`'s sgemm (single-threaded, AVX2/FMA chosen at run
 //! time). On the 2-core AMD sandbox, with one libtorch thread, MKL took 8.6 ms for the
@@ -674,7 +674,8 @@ mod tests {
     /// The layer and `at::gru` (through `nn::gru`, autograd) with the same variables:
     /// same outputs, and the same gradients of a loss that uses the outputs and the
     /// last state, for the weights, for h0 (from another layer, as the decoder's) and
-    /// for x.
+    /// for x; and the same weight and h0 gradients when x needs none (the path that
+    /// keeps no per-step input gradients, as in training on data).
     #[test]
     fn matches_at_gru_forward_and_backward() {
         tch::manual_seed(3);
@@ -693,8 +694,8 @@ mod tests {
         let a = Tensor::randn([b, h], (Kind::Float, Device::Cpu));
         let target = Tensor::randn([b, t, h], (Kind::Float, Device::Cpu));
 
-        let run = |own: bool| -> (Tensor, Vec<Tensor>) {
-            let xg = x.detach().set_requires_grad(true);
+        let run_with = |own: bool, x_grad: bool| -> (Tensor, Vec<Tensor>) {
+            let xg = x.detach().set_requires_grad(x_grad);
             let ag = a.detach().set_requires_grad(true);
             let h0 = ag.tanh() * 0.5; // h0 with a graph of its own
             let out = if own {
@@ -715,10 +716,13 @@ mod tests {
                     .iter()
                     .map(|n| store.variables()[&format!("g.{n}")].grad().copy())
                     .collect();
-            grads.push(xg.grad().copy());
+            if x_grad {
+                grads.push(xg.grad().copy());
+            }
             grads.push(ag.grad().copy());
             (out.detach().contiguous(), grads)
         };
+        let run = |own: bool| run_with(own, true);
         let (o1, g1) = run(true);
         let (o2, g2) = run(false);
         let close = |p: &Tensor, q: &Tensor| {
@@ -734,11 +738,31 @@ mod tests {
         for (k, (p, q)) in g1.iter().zip(&g2).enumerate() {
             assert!(close(p, q) < 1e-5, "gradient {k} differs: {}", close(p, q));
         }
+
         // A second step accumulates into the same gradients (as autograd does).
         let before = vs.variables()["g.weight_hh_l0"].grad().copy();
         let _ = run(true);
         let after = vs.variables()["g.weight_hh_l0"].grad();
         assert!(close(&after, &(&before * 2.0)) < 1e-6);
+        // Without a gradient for x, from zeroed gradients.
+        for v in vs
+            .trainable_variables()
+            .iter()
+            .chain(&vs2.trainable_variables())
+        {
+            let _ = v.grad().zero_();
+        }
+        let ((_, n1), (_, n2)) = (run_with(true, false), run_with(false, false));
+        assert_eq!(n1.len(), 5);
+        for (k, (p, q)) in n1.iter().zip(&n2).enumerate() {
+            assert!(
+                close(p, q) < 1e-5,
+                "without dx, gradient {k} differs: {}",
+                close(p, q)
+            );
+        }
+        // x's gradient or not, dW_hh is that of one step (the first run's).
+        assert!(close(&n1[1], &before) < 1e-6);
     }
 
     #[test]
