@@ -437,25 +437,29 @@ unsafe fn f32s_mut(t: &Tensor) -> &'static mut [f32] {
 /// vectorises (AVX2 where the CPU has it, chosen at run time; no FMA contraction, so
 /// both paths give the same bits).
 mod kernel {
-    /// `pub fn $name(args)`: `$imp(args)` compiled twice, for the baseline target and
-    /// with AVX2, and the AVX2 copy taken when the CPU has it (checked at run time;
-    /// `std` caches the answer).
+    /// `pub fn name(args) { body }`, compiled twice: for the baseline target and with
+    /// AVX2, the AVX2 copy taken when the CPU has it (checked at run time; `std` caches
+    /// the answer). The body is inlined into both copies, so LLVM vectorises each for
+    /// its target.
     macro_rules! dispatch {
-        ($(#[$doc:meta])* $name:ident => $imp:ident($($arg:ident: $ty:ty),* $(,)?)) => {
+        ($(#[$doc:meta])* pub fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
             $(#[$doc])*
             #[allow(clippy::too_many_arguments)]
             pub fn $name($($arg: $ty),*) {
+                #[inline(always)]
+                #[allow(clippy::too_many_arguments)]
+                fn imp($($arg: $ty),*) $body
                 #[cfg(target_arch = "x86_64")]
                 if std::is_x86_feature_detected!("avx2") {
                     #[target_feature(enable = "avx2")]
                     #[allow(clippy::too_many_arguments)]
                     unsafe fn avx2($($arg: $ty),*) {
-                        $imp($($arg),*)
+                        imp($($arg),*)
                     }
                     // SAFETY: the CPU has AVX2.
                     return unsafe { avx2($($arg),*) };
                 }
-                $imp($($arg),*)
+                imp($($arg),*)
             }
         };
     }
@@ -464,7 +468,7 @@ mod kernel {
         /// One step forward for a batch: gates `[B, 3H]` (r, z, n), the n part of the
         /// hidden projection `[B, H]` (for the backward) and the new state `[B, H]`
         /// from the input and hidden projections `[B, 3H]` and the state `[B, H]`.
-        forward => forward_impl(
+        pub fn forward(
             h: usize,
             gi: &[f32],
             gh: &[f32],
@@ -472,7 +476,35 @@ mod kernel {
             gates: &mut [f32],
             ghn: &mut [f32],
             next: &mut [f32],
-        )
+        ) {
+            let rows = gi
+                .chunks_exact(3 * h)
+                .zip(gh.chunks_exact(3 * h))
+                .zip(prev.chunks_exact(h))
+                .zip(gates.chunks_exact_mut(3 * h))
+                .zip(ghn.chunks_exact_mut(h))
+                .zip(next.chunks_exact_mut(h));
+            for (((((gi, gh), hp), g), gn_h), hn) in rows {
+                // Every slice cut to exactly h, so that the loop has no bounds checks and
+                // vectorises.
+                let (gr, rest) = g.split_at_mut(h);
+                let (gz, gn) = rest.split_at_mut(h);
+                let (gz, gn, hp, hn) = (&mut gz[..h], &mut gn[..h], &hp[..h], &mut hn[..h]);
+                let gn_h = &mut gn_h[..h];
+                let (ir, iz, inn) = (&gi[..h], &gi[h..2 * h], &gi[2 * h..3 * h]);
+                let (hr, hz, hh) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
+                for j in 0..h {
+                    let r = sigmoid(ir[j] + hr[j]);
+                    let z = sigmoid(iz[j] + hz[j]);
+                    let n = tanh(inn[j] + r * hh[j]);
+                    gr[j] = r;
+                    gz[j] = z;
+                    gn[j] = n;
+                    gn_h[j] = hh[j];
+                    hn[j] = (hp[j] - n) * z + n;
+                }
+            }
+        }
     }
 
     dispatch! {
@@ -480,7 +512,7 @@ mod kernel {
         /// the gradient carried from the step after it; writes the gradients of the input
         /// and hidden pre-activations (`[B, 3H]` each) and dL/dh through the `z ⊙ h` path
         /// (`direct`); the caller adds the path through W_hh.
-        backward => backward_impl(
+        pub fn backward(
             h: usize,
             dout: &[f32],
             dh: &[f32],
@@ -490,97 +522,44 @@ mod kernel {
             dgi: &mut [f32],
             dgh: &mut [f32],
             direct: &mut [f32],
-        )
-    }
-
-    #[inline(always)]
-    fn forward_impl(
-        h: usize,
-        gi: &[f32],
-        gh: &[f32],
-        prev: &[f32],
-        gates: &mut [f32],
-        ghn: &mut [f32],
-        next: &mut [f32],
-    ) {
-        let rows = gi
-            .chunks_exact(3 * h)
-            .zip(gh.chunks_exact(3 * h))
-            .zip(prev.chunks_exact(h))
-            .zip(gates.chunks_exact_mut(3 * h))
-            .zip(ghn.chunks_exact_mut(h))
-            .zip(next.chunks_exact_mut(h));
-        for (((((gi, gh), hp), g), gn_h), hn) in rows {
-            // Every slice cut to exactly h, so that the loop has no bounds checks and
-            // vectorises.
-            let (gr, rest) = g.split_at_mut(h);
-            let (gz, gn) = rest.split_at_mut(h);
-            let (gz, gn, hp, hn) = (&mut gz[..h], &mut gn[..h], &hp[..h], &mut hn[..h]);
-            let gn_h = &mut gn_h[..h];
-            let (ir, iz, inn) = (&gi[..h], &gi[h..2 * h], &gi[2 * h..3 * h]);
-            let (hr, hz, hh) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
-            for j in 0..h {
-                let r = sigmoid(ir[j] + hr[j]);
-                let z = sigmoid(iz[j] + hz[j]);
-                let n = tanh(inn[j] + r * hh[j]);
-                gr[j] = r;
-                gz[j] = z;
-                gn[j] = n;
-                gn_h[j] = hh[j];
-                hn[j] = (hp[j] - n) * z + n;
-            }
-        }
-    }
-
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn backward_impl(
-        h: usize,
-        dout: &[f32],
-        dh: &[f32],
-        gates: &[f32],
-        ghn: &[f32],
-        prev: &[f32],
-        dgi: &mut [f32],
-        dgh: &mut [f32],
-        direct: &mut [f32],
-    ) {
-        let rows = dout
-            .chunks_exact(h)
-            .zip(dh.chunks_exact(h))
-            .zip(gates.chunks_exact(3 * h))
-            .zip(ghn.chunks_exact(h))
-            .zip(prev.chunks_exact(h))
-            .zip(dgi.chunks_exact_mut(3 * h))
-            .zip(dgh.chunks_exact_mut(3 * h))
-            .zip(direct.chunks_exact_mut(h));
-        for (((((((dout, dh), g), gh), hp), dgi), dgh), dir) in rows {
-            let (r, z, n) = (&g[..h], &g[h..2 * h], &g[2 * h..3 * h]);
-            let (hh, dout, dh, hp) = (&gh[..h], &dout[..h], &dh[..h], &hp[..h]);
-            let (di_r, rest) = dgi.split_at_mut(h);
-            let (di_z, di_n) = rest.split_at_mut(h);
-            let (dh_r, rest) = dgh.split_at_mut(h);
-            let (dh_z, dh_n) = rest.split_at_mut(h);
-            let (di_z, di_n, dh_z, dh_n) = (
-                &mut di_z[..h],
-                &mut di_n[..h],
-                &mut dh_z[..h],
-                &mut dh_n[..h],
-            );
-            let dir = &mut dir[..h];
-            for j in 0..h {
-                let d = dout[j] + dh[j];
-                let (r, z, n) = (r[j], z[j], n[j]);
-                let dn = d * (1.0 - z) * (1.0 - n * n);
-                let dz = d * (hp[j] - n) * z * (1.0 - z);
-                let dr = dn * hh[j] * r * (1.0 - r);
-                di_r[j] = dr;
-                di_z[j] = dz;
-                di_n[j] = dn;
-                dh_r[j] = dr;
-                dh_z[j] = dz;
-                dh_n[j] = dn * r;
-                dir[j] = d * z;
+        ) {
+            let rows = dout
+                .chunks_exact(h)
+                .zip(dh.chunks_exact(h))
+                .zip(gates.chunks_exact(3 * h))
+                .zip(ghn.chunks_exact(h))
+                .zip(prev.chunks_exact(h))
+                .zip(dgi.chunks_exact_mut(3 * h))
+                .zip(dgh.chunks_exact_mut(3 * h))
+                .zip(direct.chunks_exact_mut(h));
+            for (((((((dout, dh), g), gh), hp), dgi), dgh), dir) in rows {
+                let (r, z, n) = (&g[..h], &g[h..2 * h], &g[2 * h..3 * h]);
+                let (hh, dout, dh, hp) = (&gh[..h], &dout[..h], &dh[..h], &hp[..h]);
+                let (di_r, rest) = dgi.split_at_mut(h);
+                let (di_z, di_n) = rest.split_at_mut(h);
+                let (dh_r, rest) = dgh.split_at_mut(h);
+                let (dh_z, dh_n) = rest.split_at_mut(h);
+                let (di_z, di_n, dh_z, dh_n) = (
+                    &mut di_z[..h],
+                    &mut di_n[..h],
+                    &mut dh_z[..h],
+                    &mut dh_n[..h],
+                );
+                let dir = &mut dir[..h];
+                for j in 0..h {
+                    let d = dout[j] + dh[j];
+                    let (r, z, n) = (r[j], z[j], n[j]);
+                    let dn = d * (1.0 - z) * (1.0 - n * n);
+                    let dz = d * (hp[j] - n) * z * (1.0 - z);
+                    let dr = dn * hh[j] * r * (1.0 - r);
+                    di_r[j] = dr;
+                    di_z[j] = dz;
+                    di_n[j] = dn;
+                    dh_r[j] = dr;
+                    dh_z[j] = dz;
+                    dh_n[j] = dn * r;
+                    dir[j] = d * z;
+                }
             }
         }
     }
