@@ -119,12 +119,23 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
     let feat = |i: usize, f: usize| s[i + f];
     let target = |i: usize| s[i + lags];
     let query: Vec<f64> = s[s.len() - lags..].to_vec();
-    // Each feature sorted once per step; trees reuse the order with bootstrap weights.
+    // Each feature's order of the examples, shared by all trees (bootstrap counts act
+    // as weights). Feature f of example i is s[i + f], so every feature is a window of
+    // the one series: one stable sort of `s` gives all of them, each the sorted
+    // positions j in [f, f + n) mapped to i = j − f. Ties keep ascending i, as a
+    // stable sort of each feature on its own would.
+    let by_value: Vec<usize> = {
+        let mut o: Vec<usize> = (0..s.len()).collect();
+        o.sort_by(|&a, &b| s[a].total_cmp(&s[b]));
+        o
+    };
     let order: Vec<Vec<usize>> = (0..lags)
         .map(|f| {
-            let mut o: Vec<usize> = (0..n).collect();
-            o.sort_by(|&a, &b| feat(a, f).total_cmp(&feat(b, f)));
-            o
+            by_value
+                .iter()
+                .filter(|&&j| j >= f && j < f + n)
+                .map(|&j| j - f)
+                .collect()
         })
         .collect();
     let mut rng =
@@ -263,10 +274,18 @@ fn best_split(
     }
     let parent = q_all - s_all * s_all / w_all;
     let mut best: Option<(f64, usize, f64)> = None;
+    let mut buf = vec![0usize; node_of.len()];
     for (f, ord) in order.iter().enumerate() {
         let (mut w, mut s, mut q) = (0.0, 0.0, 0.0);
-        let members: Vec<usize> = ord.iter().copied().filter(|&i| node_of[i] == k).collect();
-        for pair in members.windows(2) {
+        // The node's members in feature order, written without a branch: membership
+        // is a coin flip per example, and this filter was most of a step's time when
+        // it mispredicted.
+        let mut m = 0;
+        for &i in ord {
+            buf[m] = i;
+            m += usize::from(node_of[i] == k);
+        }
+        for pair in buf[..m].windows(2) {
             let (i, next) = (pair[0], pair[1]);
             let (c, y) = (counts[i] as f64, target(i));
             w += c;
@@ -392,5 +411,59 @@ mod tests {
         }
         let rate = miss as f64 / 3000.0;
         assert!((0.04..0.16).contains(&rate), "miss rate {rate}");
+    }
+    /// The thresholds of three parameter sets over every window of a stream with
+    /// ties, infinities, NaN, zeros, negatives and a constant tail, pinned by a hash
+    /// of their bits. The value was computed by the version that sorted each feature
+    /// on its own and filtered members with a branch (before the speed-up); any change
+    /// to a split decision or to the arithmetic of the split search changes it.
+    #[test]
+    fn thresholds_are_pinned_bit_for_bit() {
+        let mut x = 99u64;
+        let mut s: Vec<f64> = (0..1500)
+            .map(|i| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+                let v = -(1.0 - u).ln() * if i > 700 { 3.0 } else { 1.0 };
+                if i % 41 == 3 {
+                    [f64::INFINITY, f64::NAN, 0.0, -2.0, 1e300, 0.5][i % 6]
+                } else if i % 13 == 0 {
+                    1.0
+                } else {
+                    v
+                }
+            })
+            .collect();
+        s.extend((0..200).map(|i| (i % 3) as f64));
+        let params = [
+            Params::default(),
+            Params {
+                window: 60,
+                lags: 5,
+                ..Params::default()
+            },
+            Params {
+                depth: 4,
+                min_leaf: 3,
+                trees: 3,
+                betas: 1,
+                ..Params::default()
+            },
+        ];
+        // FNV-1a over the thresholds' bits, in order.
+        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        let mut count = 0;
+        for p in &params {
+            for end in (p.lags + 1)..s.len() {
+                let lo = end.saturating_sub(p.window + p.lags);
+                let q = predict_threshold(p, 0.1, &s[lo..end], 7, end as u64);
+                hash = (hash ^ q.to_bits()).wrapping_mul(0x0000_0100_0000_01b3);
+                count += 1;
+            }
+        }
+        assert_eq!(count, 5072);
+        assert_eq!(hash, 0xa6bf_7d0a_7ba6_300d, "{hash:#x}");
     }
 }
