@@ -4,7 +4,7 @@
 //! a line per difference otherwise.
 //!
 //! `cargo run --release --example compare_runs -- BEFORE AFTER`
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -21,7 +21,7 @@ fn read_steps(path: &Path) -> Result<RecordBatch, String> {
         .first()
         .map(|b| b.schema())
         .ok_or_else(|| format!("{}: no rows", path.display()))?;
-    arrow::compute::concat_batches(&schema, &batches).map_err(|e| e.to_string())
+    arrow_select::concat::concat_batches(&schema, &batches).map_err(|e| e.to_string())
 }
 
 /// Files named `steps.parquet` below `dir/cells`, as paths relative to `dir`.

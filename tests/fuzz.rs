@@ -392,7 +392,7 @@ type Values<'a> = Result<Vec<f64>, Vec<&'a str>>;
 
 /// A Parquet file of `columns` (Float64 or Utf8 by the values given).
 fn parquet(columns: Vec<(&str, Values)>) -> Vec<u8> {
-    use arrow::array::{ArrayRef, Float64Array, StringArray};
+    use arrow_array::{ArrayRef, Float64Array, StringArray};
     use std::sync::Arc;
     let cols: Vec<(&str, ArrayRef)> = columns
         .into_iter()
@@ -404,7 +404,7 @@ fn parquet(columns: Vec<(&str, Values)>) -> Vec<u8> {
             (n, a)
         })
         .collect();
-    let batch = arrow::record_batch::RecordBatch::try_from_iter(cols).unwrap();
+    let batch = arrow_array::RecordBatch::try_from_iter(cols).unwrap();
     let mut out = Vec::new();
     let mut w = parquet::arrow::ArrowWriter::try_new(&mut out, batch.schema(), None).unwrap();
     w.write(&batch).unwrap();
@@ -639,8 +639,8 @@ fn parquet_decoder_panics_are_input_errors() {
 
 /// A predictions file (the `predictions` model's schema): 4 samples, K = 2, J = 3.
 fn predictions_seed() -> Vec<u8> {
-    use arrow::array::{ArrayRef, ListArray, UInt64Array};
-    use arrow::datatypes::Float64Type;
+    use arrow_array::types::Float64Type;
+    use arrow_array::{ArrayRef, ListArray, UInt64Array};
     use std::sync::Arc;
     let list = |rows: Vec<Vec<f64>>| -> ArrayRef {
         Arc::new(ListArray::from_iter_primitive::<Float64Type, _, _>(
@@ -656,7 +656,7 @@ fn predictions_seed() -> Vec<u8> {
             .collect(),
     );
     let sigma = list((0..4).map(|i| vec![1.0 + i as f64]).collect());
-    let batch = arrow::record_batch::RecordBatch::try_from_iter([
+    let batch = arrow_array::RecordBatch::try_from_iter([
         ("sample_id", ids),
         ("probs", probs),
         ("modes", modes),

@@ -207,7 +207,7 @@ fn run_tiny(dir: &Path) -> PathBuf {
 
 #[test]
 fn end_to_end_run_writes_consistent_outputs() {
-    use arrow::array::{Array, BooleanArray};
+    use arrow_array::{Array, BooleanArray};
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let tmp = tempfile::tempdir().unwrap();
     let out = run_tiny(tmp.path());

@@ -21,8 +21,8 @@
 //! parallel, one at a time per worker.
 use super::loader::{self, Fractions, RawSample, Skips};
 use super::Frame;
-use arrow::array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
-use arrow::datatypes::DataType;
+use arrow_array::{Array, BooleanArray, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::DataType;
 use cuqds_contract::{defaults, Dataset, Plugin, PluginError, PluginResult, Splits, D};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
@@ -157,7 +157,7 @@ fn column(
     let col = batch
         .column_by_name(name)
         .ok_or_else(|| bad(file, None, format!("missing column `{name}`")))?;
-    arrow::compute::cast(col, to).map_err(|e| {
+    arrow_cast::cast(col, to).map_err(|e| {
         bad(
             file,
             None,

@@ -16,8 +16,10 @@
 //! N` (CSV, counting every line of the file) or `row N` (Parquet, from 1), with the
 //! column — and what was expected. Missing values come back as `None`; the `required_*`
 //! accessors turn them into an error at their place.
-use arrow::array::{Array, AsArray, RecordBatch};
-use arrow::datatypes::{DataType, Float64Type, UInt64Type};
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float64Type, UInt64Type};
+use arrow_array::{Array, RecordBatch};
+use arrow_schema::DataType;
 use cuqds_contract::PluginError;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use std::path::{Path, PathBuf};
@@ -180,7 +182,7 @@ impl Table {
             row0 += batch.num_rows();
             batches.push(batch);
         }
-        let batch = arrow::compute::concat_batches(&schema, &batches)
+        let batch = arrow_select::concat::concat_batches(&schema, &batches)
             .map_err(|e| bad(path, None, format!("cannot read: {e}")))?;
         Ok(Table {
             path: path.to_path_buf(),
@@ -281,15 +283,14 @@ impl Table {
 
     /// A Parquet column cast to `to` (an error naming the column's own type if it
     /// cannot be).
-    fn parquet_column(&self, name: &str, to: &DataType) -> Result<arrow::array::ArrayRef> {
+    fn parquet_column(&self, name: &str, to: &DataType) -> Result<arrow_array::ArrayRef> {
         let Source::Parquet(b) = &self.source else {
             unreachable!("parquet_column on a CSV table")
         };
         self.require(&[name])?;
         let col = b.column_by_name(name).expect("required");
         let numeric_ok = col.data_type().is_numeric() || col.data_type() == &DataType::Null;
-        if (to.is_numeric() && !numeric_ok) || !arrow::compute::can_cast_types(col.data_type(), to)
-        {
+        if (to.is_numeric() && !numeric_ok) || !arrow_cast::can_cast_types(col.data_type(), to) {
             return Err(self.error(
                 None,
                 format!(
@@ -299,7 +300,7 @@ impl Table {
                 ),
             ));
         }
-        arrow::compute::cast(col, to).map_err(|e| self.error(None, format!("column `{name}`: {e}")))
+        arrow_cast::cast(col, to).map_err(|e| self.error(None, format!("column `{name}`: {e}")))
     }
 
     /// A column as numbers (missing values `None`).

@@ -167,15 +167,15 @@ fn torchscript_shape_mismatch_names_expected_and_actual() {
 
 /// Write a predictions file (see the `predictions` plugin's schema).
 fn write_predictions(path: &Path, ids: &[u64], probs: &[Vec<f64>], modes: &[Vec<f64>]) {
-    use arrow::array::{ArrayRef, ListArray, UInt64Array};
-    use arrow::datatypes::Float64Type;
+    use arrow_array::types::Float64Type;
+    use arrow_array::{ArrayRef, ListArray, UInt64Array};
     use std::sync::Arc;
     let list = |rows: &[Vec<f64>]| -> ArrayRef {
         Arc::new(ListArray::from_iter_primitive::<Float64Type, _, _>(
             rows.iter().map(|r| Some(r.iter().map(|&v| Some(v)))),
         ))
     };
-    let batch = arrow::record_batch::RecordBatch::try_from_iter([
+    let batch = arrow_array::RecordBatch::try_from_iter([
         (
             "sample_id",
             Arc::new(UInt64Array::from(ids.to_vec())) as ArrayRef,

@@ -78,11 +78,11 @@ fn bad(path: &Path, row: Option<usize>, reason: impl Into<String>) -> PluginErro
 
 fn list_column(
     path: &Path,
-    batch: &arrow::record_batch::RecordBatch,
+    batch: &arrow_array::RecordBatch,
     name: &str,
     required: bool,
 ) -> PluginResult<Option<Vec<Vec<f64>>>> {
-    use arrow::array::{Array, Float64Array, ListArray};
+    use arrow_array::{Array, Float64Array, ListArray};
     let Some(col) = batch.column_by_name(name) else {
         return if required {
             Err(bad(
@@ -218,12 +218,8 @@ impl Table {
 
 /// Appends one batch's `sample_id` column (uint64, or int64 without negative values) to
 /// `ids`.
-fn push_ids(
-    path: &Path,
-    batch: &arrow::record_batch::RecordBatch,
-    ids: &mut Vec<u64>,
-) -> PluginResult<()> {
-    use arrow::array::{Array, Int64Array, UInt64Array};
+fn push_ids(path: &Path, batch: &arrow_array::RecordBatch, ids: &mut Vec<u64>) -> PluginResult<()> {
+    use arrow_array::{Array, Int64Array, UInt64Array};
     let col = batch.column_by_name("sample_id").ok_or_else(|| {
         bad(
             path,
