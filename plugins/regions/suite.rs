@@ -105,12 +105,32 @@ fn boundary(shape: &Shape, t: f64, scale: f64) -> [f64; 2] {
 
 /// The step scores of `truth` with point j replaced by `p`.
 fn step_score_at(r: &dyn Region, s: &SampleView, truth: &[f64], j: usize, p: [f64; 2]) -> f64 {
-    let mut t = truth.to_vec();
-    t[2 * j] = p[0];
-    t[2 * j + 1] = p[1];
-    let mut out = vec![0.0; truth.len() / 2];
-    r.step_scores(s, &t, &mut out);
-    out[j]
+    ScoreAt::new(truth).score(r, s, j, p)
+}
+
+/// [`step_score_at`] with its buffers kept between calls: the Monte Carlo areas call
+/// it about 10^6 times per case, and the two allocations were a quarter of that time.
+struct ScoreAt {
+    truth: Vec<f64>,
+    out: Vec<f64>,
+}
+
+impl ScoreAt {
+    fn new(truth: &[f64]) -> Self {
+        Self {
+            truth: truth.to_vec(),
+            out: vec![0.0; truth.len() / 2],
+        }
+    }
+
+    /// Step j's score with point j at `p`; the other points stay those of `new`'s
+    /// truth as long as the caller keeps to one j.
+    fn score(&mut self, r: &dyn Region, s: &SampleView, j: usize, p: [f64; 2]) -> f64 {
+        self.truth[2 * j] = p[0];
+        self.truth[2 * j + 1] = p[1];
+        r.step_scores(s, &self.truth, &mut self.out);
+        self.out[j]
+    }
 }
 
 const EPS: f64 = 1e-6;
@@ -315,7 +335,7 @@ fn monte_carlo(r: &dyn Region, s: &SampleView, q: f64, j: usize, n: usize, seed:
         Shape::Rect { half, .. } => 4.0 * half[0] * half[1],
         _ => unreachable!(),
     };
-    let truth = s.top_mode().to_vec();
+    let mut at = ScoreAt::new(s.top_mode());
     let total: f64 = strata.iter().map(size).sum();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut estimate = 0.0;
@@ -327,7 +347,7 @@ fn monte_carlo(r: &dyn Region, s: &SampleView, q: f64, j: usize, n: usize, seed:
                 .enumerate()
                 .any(|(c, o)| c != b && o.contains_scaled(p, 1.0 - 1e-9));
             if !inner {
-                let v = step_score_at(r, s, &truth, j, p);
+                let v = at.score(r, s, j, p);
                 assert!(
                     v > q,
                     "the region reaches the sampling boundary: {v} <= {q}"
@@ -352,7 +372,7 @@ fn monte_carlo(r: &dyn Region, s: &SampleView, q: f64, j: usize, n: usize, seed:
             if strata[..b].iter().any(|o| o.contains_scaled(p, 1.0)) {
                 continue;
             }
-            hits += (step_score_at(r, s, &truth, j, p) <= q) as usize;
+            hits += (at.score(r, s, j, p) <= q) as usize;
         }
         estimate += size(rect) * hits as f64 / m as f64;
     }
