@@ -118,8 +118,14 @@ def export_aoti(model, args, path):
         package_path=path,
         # The plugin runs packages with AOTI_RUNTIME_CHECK_INPUTS=1 (shape and dtype
         # checks); without check_lowerbound=False those also require every dynamic
-        # size to be >= 2, which rejects M = 0.
-        inductor_configs={"aot_inductor.metadata": metadata, "aot_inductor.check_lowerbound": False},
+        # size to be >= 2, which rejects M = 0. precompile_headers=False: building the
+        # precompiled header costs more than it saves for a single package (one export
+        # 44-58 s with it, 37-47 s without on a 2-core machine); the package is the same.
+        inductor_configs={
+            "aot_inductor.metadata": metadata,
+            "aot_inductor.check_lowerbound": False,
+            "aot_inductor.precompile_headers": False,
+        },
     )
     return model.cpu()
 
