@@ -9,9 +9,12 @@ TORCH_VERSION="2.13.0"
 VENV=".venv"
 PY="${PYTHON:-python3}"
 
+# Both checks read the installed package's metadata and location without importing
+# torch: an import takes 5-10 s on 2 cores, and every README command runs this script.
+# The library check below and the build itself catch a broken install.
 have_torch() {
   [ -x "$VENV/bin/python" ] &&
-    [ "$("$VENV/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null)" = "$TORCH_VERSION" ]
+    [ "$("$VENV/bin/python" -c 'import importlib.metadata as m; print(m.version("torch").split("+")[0])' 2>/dev/null)" = "$TORCH_VERSION" ]
 }
 
 if ! have_torch; then
@@ -21,7 +24,7 @@ if ! have_torch; then
   have_torch || { echo "[setup] torch $TORCH_VERSION did not install into $VENV" >&2; exit 1; }
 fi
 
-torch_dir="$("$VENV/bin/python" -W ignore -c 'import os, torch; print(os.path.dirname(torch.__file__))' 2>/dev/null)"
+torch_dir="$("$VENV/bin/python" -c 'import importlib.util as u, os; print(os.path.dirname(u.find_spec("torch").origin))' 2>/dev/null)"
 if [ "$(readlink "$VENV/torch" 2>/dev/null)" != "$torch_dir" ]; then
   ln -sfn "$torch_dir" "$VENV/torch"
 fi
