@@ -20,7 +20,9 @@ have_torch() {
 if ! have_torch; then
   echo "[setup] creating $VENV with torch==$TORCH_VERSION (one time, ~2 minutes, ~4.7 GB)" >&2
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-  "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==$TORCH_VERSION"
+  # --no-compile: no .pyc for the ~5,600 Python files of torch and its dependencies at
+  # install time (Python writes those of the modules it imports when it first does).
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check --no-compile "torch==$TORCH_VERSION"
   have_torch || { echo "[setup] torch $TORCH_VERSION did not install into $VENV" >&2; exit 1; }
 fi
 
