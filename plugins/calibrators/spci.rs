@@ -426,7 +426,8 @@ mod tests {
                     .wrapping_mul(6364136223846793005)
                     .wrapping_add(1442695040888963407);
                 let u = (x >> 11) as f64 / (1u64 << 53) as f64;
-                let v = -(1.0 - u).ln() * if i > 700 { 3.0 } else { 1.0 };
+                // Heavy-tailed without libm (whose last bit may differ between CPUs).
+                let v = u / (1.0 - 0.999 * u) * if i > 700 { 3.0 } else { 1.0 };
                 if i % 41 == 3 {
                     [f64::INFINITY, f64::NAN, 0.0, -2.0, 1e300, 0.5][i % 6]
                 } else if i % 13 == 0 {
@@ -464,6 +465,6 @@ mod tests {
             }
         }
         assert_eq!(count, 5072);
-        assert_eq!(hash, 0xa6bf_7d0a_7ba6_300d, "{hash:#x}");
+        assert_eq!(hash, 0xa20e_a359_7aaa_6ce0, "{hash:#x}");
     }
 }
