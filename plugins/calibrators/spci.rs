@@ -412,11 +412,13 @@ mod tests {
         let rate = miss as f64 / 3000.0;
         assert!((0.04..0.16).contains(&rate), "miss rate {rate}");
     }
+
     /// The thresholds of three parameter sets over every window of a stream with
     /// ties, infinities, NaN, zeros, negatives and a constant tail, pinned by a hash
     /// of their bits. The value was computed by the version that sorted each feature
-    /// on its own and filtered members with a branch (before the speed-up); any change
-    /// to a split decision or to the arithmetic of the split search changes it.
+    /// on its own and filtered members with a branch (5ff5450, before the speed-up).
+    /// The stream uses only +, × and /, exact in IEEE arithmetic on every CPU; moving
+    /// one split threshold (the midpoint rule) makes the test fail.
     #[test]
     fn thresholds_are_pinned_bit_for_bit() {
         let mut x = 99u64;
