@@ -74,6 +74,9 @@ if [ ! -d "$CARGO_TARGET_DIR/release" ] && [ -d target/release/deps ]; then
 fi
 export LIBTORCH="$TORCH_DIR" LIBTORCH_CXX11_ABI=1
 export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-1}"
+# This machine has no GPU, so build.rs would leave libtorch_cuda unlinked; the bundle
+# is for a GPU machine and must link it.
+export CUQDS_LINK_CUDA=1
 unset LIBTORCH_USE_PYTORCH LIBTORCH_BYPASS_VERSION_CHECK
 say "cargo build --release (cuqds, cuqds-engine, example gpr_variance) against torch $TORCH_VERSION, tch $TCH_VERSION"
 (cd "$SRC" && cargo build --release --quiet -p cuqds -p cuqds-engine --bins \
@@ -82,6 +85,9 @@ for c in tch torch-sys; do
   v=$(grep -A1 -x "name = \"$c\"" "$SRC/Cargo.lock" | sed -n 's/^version = "\(.*\)"/\1/p')
   [ "$v" = "$TCH_VERSION" ] || { say "the copy's Cargo.lock has $c $v, not $TCH_VERSION"; exit 1; }
 done
+
+LD_LIBRARY_PATH="$TORCH_DIR/lib" "$VENV/bin/patchelf" --print-needed "$CARGO_TARGET_DIR/release/cuqds-engine" |
+  grep -qx libtorch_cuda.so || { say "the bundle's cuqds-engine does not link libtorch_cuda.so"; exit 1; }
 
 # 4. The bundle.
 rm -rf "$BUNDLE"

@@ -681,6 +681,10 @@ fn launcher_links_no_libtorch_and_hands_model_verbs_to_the_engine() {
         out.status.success() && text.contains("sum(0..=10) = 55"),
         "{text}"
     );
+    // build.rs links libtorch_cuda only where CUDA can serve; `info` tells the truth
+    // about it (the line names the reason when it is not linked).
+    let cuda = ldd(engine.to_str().unwrap()).contains("libtorch_cuda.so");
+    assert_eq!(text.contains("libtorch_cuda not linked"), !cuda, "{text}");
 }
 
 /// The leaderboard of a 3-seed toy run against a hand computation from its

@@ -128,10 +128,10 @@ impl Backend for TorchBackend {
 
     fn info(&self) -> String {
         format!(
-            "libtorch smoke test: sum(0..=10) = {}\nCUDA available: {}\n\
+            "libtorch smoke test: sum(0..=10) = {}\n{}\n\
              code identity of the checkpoint cache: {} ({} files)\n",
             torch::smoke_sum(10),
-            torch::cuda_available(),
+            torch::cuda_line(),
             train::code_identity(),
             train::code_files()
         )
