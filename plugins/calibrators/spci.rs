@@ -273,10 +273,18 @@ fn best_split(
         return None;
     }
     let parent = q_all - s_all * s_all / w_all;
+    let bar = parent - 1e-12 * parent.abs();
     let mut best: Option<(f64, usize, f64)> = None;
-    let mut buf = vec![0usize; node_of.len()];
+    let n = node_of.len();
+    let mut buf = vec![0usize; n];
+    // Per split position p (between the p-th and (p+1)-th member): the left side's
+    // weight, sum and sum of squares, and its sum of squared errors. The sums are a
+    // running total (one chain); the errors, two divisions each, are computed in a
+    // separate loop without dependences, which the compiler turns into vector
+    // divisions — the same IEEE operations in the same order per position, so the same
+    // bits as computing each in the running loop.
+    let (mut lw, mut ls, mut lq, mut sse) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     for (f, ord) in order.iter().enumerate() {
-        let (mut w, mut s, mut q) = (0.0, 0.0, 0.0);
         // The node's members in feature order, written without a branch: membership
         // is a coin flip per example, and this filter was most of a step's time when
         // it mispredicted.
@@ -285,20 +293,36 @@ fn best_split(
             buf[m] = i;
             m += usize::from(node_of[i] == k);
         }
-        for pair in buf[..m].windows(2) {
-            let (i, next) = (pair[0], pair[1]);
+        if m < 2 {
+            continue;
+        }
+        let splits = m - 1;
+        let (mut w, mut s, mut q) = (0.0, 0.0, 0.0);
+        for (p, &i) in buf[..splits].iter().enumerate() {
             let (c, y) = (counts[i] as f64, target(i));
             w += c;
             s += c * y;
             q += c * y * y;
-            let (a, b) = (feat(i, f), feat(next, f));
+            (lw[p], ls[p], lq[p]) = (w, s, q);
+        }
+        for (((e, &w), &s), &q) in sse[..splits]
+            .iter_mut()
+            .zip(&lw[..splits])
+            .zip(&ls[..splits])
+            .zip(&lq[..splits])
+        {
+            let (wr, sr, qr) = (w_all - w, s_all - s, q_all - q);
+            *e = (q - s * s / w) + (qr - sr * sr / wr);
+        }
+        for p in 0..splits {
+            let (a, b) = (feat(buf[p], f), feat(buf[p + 1], f));
+            let w = lw[p];
             if a == b || w < min_leaf as f64 || w_all - w < min_leaf as f64 {
                 continue;
             }
-            let (wr, sr, qr) = (w_all - w, s_all - s, q_all - q);
-            let sse = (q - s * s / w) + (qr - sr * sr / wr);
-            if sse < parent - 1e-12 * parent.abs() && best.is_none_or(|b| sse < b.0) {
-                best = Some((sse, f, 0.5 * (a + b)));
+            let e = sse[p];
+            if e < bar && best.is_none_or(|b| e < b.0) {
+                best = Some((e, f, 0.5 * (a + b)));
             }
         }
     }
