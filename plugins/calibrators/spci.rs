@@ -9,9 +9,11 @@
 //! Our intervals are one-sided in the score (covered iff s ≤ q), so the threshold is
 //! that pair's upper quantile Q(1 − alpha + beta*); the lower one only selects beta*.
 //!
-//! Cost per step is independent of the stream length: O(window · lags · log window)
-//! for sorting each feature once per step, shared by all trees (bootstrap counts act as
-//! weights), then O(trees · nodes · lags · window). Each step's bootstrap draws come
+//! Cost per step is independent of the stream length: O(window · log window) for one
+//! sort that orders every feature, shared by all trees (bootstrap counts act as
+//! weights), then O(trees · depth · lags · window): each level of a tree reads every
+//! in-bag example once per feature, since a node's members are kept as a segment of
+//! each feature order and split by a stable partition. Each step's bootstrap draws come
 //! from an RNG seeded by (seed, step), so the result does not depend on how the stream
 //! was fed (whole-stream `run` or single `update`s) and clones continue identically.
 //! Before the test stream starts the threshold is +inf: the validation pass only fills
@@ -140,6 +142,7 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
         .collect();
     let mut rng =
         rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut scratch = Scratch::new(lags, n);
     // Weighted conditional distribution of the next score: (target, weight).
     let mut dist: Vec<(f64, f64)> = Vec::new();
     for _ in 0..p.trees {
@@ -147,12 +150,14 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
         for _ in 0..n {
             counts[rng.random_range(0..n)] += 1;
         }
-        let (node_of, k) = grow_tree(p, &order, &counts, &feat, &target, &query);
-        let total: u32 = (0..n).filter(|&i| node_of[i] == k).map(|i| counts[i]).sum();
+        let leaf = grow_tree(p, &order, &counts, &feat, &target, &query, &mut scratch);
+        // The leaf's members in ascending example index.
+        let members = &scratch.lists[lags][leaf];
+        let total: u32 = members.iter().map(|&i| counts[i]).sum();
         if total == 0 {
             continue;
         }
-        for i in (0..n).filter(|&i| node_of[i] == k) {
+        for &i in members {
             dist.push((target(i), counts[i] as f64 / total as f64));
         }
     }
@@ -162,8 +167,71 @@ pub fn predict_threshold(p: &Params, alpha: f64, s: &[f64], seed: u64, step: u64
     narrowest_upper(&mut dist, alpha, p.betas)
 }
 
-/// One tree of the quantile forest on the bootstrap `counts`: the node each example
-/// ends in (`usize::MAX`: out of bag) and the query's leaf.
+/// The buffers of one step's trees, reused from tree to tree.
+///
+/// `lists[f]` for f < lags holds the examples in feature f's order, `lists[lags]` in
+/// ascending index; in each, every node's members are one contiguous segment (the same
+/// offsets in every list). Splitting a node partitions its segment stably, so a node's
+/// members in an order are its parent's in that order, filtered — exactly what
+/// filtering the whole order by node membership gives, without reading the examples
+/// of the other nodes.
+struct Scratch {
+    lists: Vec<Vec<usize>>,
+    tmp: Vec<usize>,
+    left: Vec<bool>,
+    /// Per split position: the left side's weight, sum, sum of squares, and the
+    /// split's sum of squared errors.
+    lw: Vec<f64>,
+    ls: Vec<f64>,
+    lq: Vec<f64>,
+    sse: Vec<f64>,
+}
+
+impl Scratch {
+    fn new(lags: usize, n: usize) -> Self {
+        Self {
+            lists: vec![vec![0; n]; lags + 1],
+            tmp: vec![0; n],
+            left: vec![false; n],
+            lw: vec![0.0; n],
+            ls: vec![0.0; n],
+            lq: vec![0.0; n],
+            sse: vec![0.0; n],
+        }
+    }
+}
+
+/// Writes the in-bag examples of `src` (in its order) to the front of `dst`, without
+/// a branch (membership is a coin flip per example); returns how many.
+fn in_bag(src: impl Iterator<Item = usize>, counts: &[u32], dst: &mut [usize]) -> usize {
+    let mut m = 0;
+    for i in src {
+        dst[m] = i;
+        m += usize::from(counts[i] > 0);
+    }
+    m
+}
+
+/// Stable partition of `seg` by `left`, in place (`tmp` holds the right side); returns
+/// the size of the left side. Branch-free: each element is written to both sides and
+/// only the side it belongs to advances (a left write at `l` ≤ the read position
+/// never clobbers an element not yet read).
+fn partition(seg: &mut [usize], left: &[bool], tmp: &mut [usize]) -> usize {
+    let (mut l, mut r) = (0, 0);
+    for j in 0..seg.len() {
+        let i = seg[j];
+        let go = usize::from(left[i]);
+        seg[l] = i;
+        tmp[r] = i;
+        l += go;
+        r += 1 - go;
+    }
+    seg[l..].copy_from_slice(&tmp[..r]);
+    l
+}
+
+/// One tree of the quantile forest on the bootstrap `counts`: the query's leaf, as the
+/// range of its members in `scratch.lists[lags]` (ascending example index).
 fn grow_tree(
     p: &Params,
     order: &[Vec<usize>],
@@ -171,13 +239,22 @@ fn grow_tree(
     feat: &impl Fn(usize, usize) -> f64,
     target: &impl Fn(usize) -> f64,
     query: &[f64],
-) -> (Vec<usize>, usize) {
+    scratch: &mut Scratch,
+) -> std::ops::Range<usize> {
+    let lags = order.len();
+    let n = counts.len();
     let nodes = (1usize << (p.depth + 1)) - 1;
-    // membership: which node each example currently sits in (usize::MAX = out of bag).
-    let mut node_of: Vec<usize> = counts
-        .iter()
-        .map(|&c| if c > 0 { 0 } else { usize::MAX })
-        .collect();
+    let inner = nodes >> 1;
+    let mut m = 0;
+    for (f, list) in scratch.lists.iter_mut().enumerate() {
+        m = if f < lags {
+            in_bag(order[f].iter().copied(), counts, list)
+        } else {
+            in_bag(0..n, counts, list)
+        };
+    }
+    let mut seg = vec![0..0; nodes];
+    seg[0] = 0..m;
     let mut tree: Vec<Node> = (0..nodes)
         .map(|_| Node {
             feature: 0,
@@ -185,26 +262,35 @@ fn grow_tree(
             leaf: true,
         })
         .collect();
-    for k in 0..(nodes >> 1) {
+    for k in 0..inner {
         if k > 0 && tree[(k - 1) / 2].leaf {
             continue;
         }
-        if let Some((f, thr)) = best_split(order, &node_of, counts, k, feat, target, p.min_leaf) {
-            tree[k] = Node {
-                feature: f,
-                threshold: thr,
-                leaf: false,
-            };
-            for (i, node) in node_of.iter_mut().enumerate() {
-                if *node == k {
-                    *node = if feat(i, f) <= thr {
-                        2 * k + 1
-                    } else {
-                        2 * k + 2
-                    };
-                }
-            }
+        let range = seg[k].clone();
+        let Some((f, thr)) = best_split(scratch, range.clone(), counts, feat, target, p.min_leaf)
+        else {
+            continue;
+        };
+        tree[k] = Node {
+            feature: f,
+            threshold: thr,
+            leaf: false,
+        };
+        let Scratch {
+            lists, tmp, left, ..
+        } = scratch;
+        for &i in &lists[lags][range.clone()] {
+            left[i] = feat(i, f) <= thr;
         }
+        // The children's feature orders only where they are split in turn; every
+        // node's members in index order (the query's leaf reads them).
+        let first = if 2 * k + 1 < inner { 0 } else { lags };
+        let mut size = 0;
+        for list in &mut lists[first..] {
+            size = partition(&mut list[range.clone()], left, tmp);
+        }
+        seg[2 * k + 1] = range.start..range.start + size;
+        seg[2 * k + 2] = range.start + size..range.end;
     }
     // The query's leaf.
     let mut k = 0;
@@ -215,7 +301,7 @@ fn grow_tree(
             2 * k + 2
         };
     }
-    (node_of, k)
+    seg[k].clone()
 }
 
 /// The upper end of the narrowest interval `[F⁻¹(beta), F⁻¹(1 − alpha + beta)]` of the
@@ -250,24 +336,32 @@ fn narrowest_upper(dist: &mut [(f64, f64)], alpha: f64, betas: usize) -> f64 {
     best.1
 }
 
-/// The variance-reducing split of node `k` over all features, if any improves it.
+/// The variance-reducing split over all features of the node whose members are
+/// `range` of `scratch.lists`, if any improves it.
 fn best_split(
-    order: &[Vec<usize>],
-    node_of: &[usize],
+    scratch: &mut Scratch,
+    range: std::ops::Range<usize>,
     counts: &[u32],
-    k: usize,
     feat: &impl Fn(usize, usize) -> f64,
     target: &impl Fn(usize) -> f64,
     min_leaf: usize,
 ) -> Option<(usize, f64)> {
+    let Scratch {
+        lists,
+        lw,
+        ls,
+        lq,
+        sse,
+        ..
+    } = scratch;
+    let lags = lists.len() - 1;
     let (mut w_all, mut s_all, mut q_all) = (0.0, 0.0, 0.0);
-    for (i, &c) in counts.iter().enumerate() {
-        if node_of[i] == k {
-            let (w, y) = (c as f64, target(i));
-            w_all += w;
-            s_all += w * y;
-            q_all += w * y * y;
-        }
+    // In ascending example index, the order the sums were defined in.
+    for &i in &lists[lags][range.clone()] {
+        let (w, y) = (counts[i] as f64, target(i));
+        w_all += w;
+        s_all += w * y;
+        q_all += w * y * y;
     }
     if w_all < 2.0 * min_leaf as f64 {
         return None;
@@ -275,30 +369,21 @@ fn best_split(
     let parent = q_all - s_all * s_all / w_all;
     let bar = parent - 1e-12 * parent.abs();
     let mut best: Option<(f64, usize, f64)> = None;
-    let n = node_of.len();
-    let mut buf = vec![0usize; n];
     // Per split position p (between the p-th and (p+1)-th member): the left side's
     // weight, sum and sum of squares, and its sum of squared errors. The sums are a
     // running total (one chain); the errors, two divisions each, are computed in a
     // separate loop without dependences, which the compiler turns into vector
     // divisions — the same IEEE operations in the same order per position, so the same
     // bits as computing each in the running loop.
-    let (mut lw, mut ls, mut lq, mut sse) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-    for (f, ord) in order.iter().enumerate() {
-        // The node's members in feature order, written without a branch: membership
-        // is a coin flip per example, and this filter was most of a step's time when
-        // it mispredicted.
-        let mut m = 0;
-        for &i in ord {
-            buf[m] = i;
-            m += usize::from(node_of[i] == k);
-        }
-        if m < 2 {
+    for (f, list) in lists[..lags].iter().enumerate() {
+        // The node's members in feature order.
+        let members = &list[range.clone()];
+        if members.len() < 2 {
             continue;
         }
-        let splits = m - 1;
+        let splits = members.len() - 1;
         let (mut w, mut s, mut q) = (0.0, 0.0, 0.0);
-        for (p, &i) in buf[..splits].iter().enumerate() {
+        for (p, &i) in members[..splits].iter().enumerate() {
             let (c, y) = (counts[i] as f64, target(i));
             w += c;
             s += c * y;
@@ -315,7 +400,7 @@ fn best_split(
             *e = (q - s * s / w) + (qr - sr * sr / wr);
         }
         for p in 0..splits {
-            let (a, b) = (feat(buf[p], f), feat(buf[p + 1], f));
+            let (a, b) = (feat(members[p], f), feat(members[p + 1], f));
             let w = lw[p];
             if a == b || w < min_leaf as f64 || w_all - w < min_leaf as f64 {
                 continue;
