@@ -143,7 +143,14 @@ impl From<train::TrainError> for cuqds::Error {
         use train::TrainError;
         match e {
             TrainError::Plugin(p) => cuqds::Error::Plugin(p),
-            TrainError::NoCuda => cuqds::Error::usage(e.to_string()),
+            // The hint lives here, not in `train`: its sources are the checkpoint
+            // cache's code identity, and a message must not make every entry stale.
+            TrainError::NoCuda => match torch::cuda_linked() {
+                (true, _) => cuqds::Error::usage(e.to_string()),
+                (false, why) => {
+                    cuqds::Error::usage(format!("{e} (libtorch_cuda is not linked: {why})"))
+                }
+            },
             other => cuqds::Error::failed(format!("training: {other}")),
         }
     }

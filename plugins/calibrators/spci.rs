@@ -245,14 +245,12 @@ fn grow_tree(
     let n = counts.len();
     let nodes = (1usize << (p.depth + 1)) - 1;
     let inner = nodes >> 1;
-    let mut m = 0;
-    for (f, list) in scratch.lists.iter_mut().enumerate() {
-        m = if f < lags {
-            in_bag(order[f].iter().copied(), counts, list)
-        } else {
-            in_bag(0..n, counts, list)
-        };
+    let (by_feature, by_index) = scratch.lists.split_at_mut(lags);
+    for (ord, list) in order.iter().zip(by_feature) {
+        in_bag(ord.iter().copied(), counts, list);
     }
+    // Every list holds the same in-bag examples, so one count serves all.
+    let m = in_bag(0..n, counts, &mut by_index[0]);
     let mut seg = vec![0..0; nodes];
     seg[0] = 0..m;
     let mut tree: Vec<Node> = (0..nodes)

@@ -73,10 +73,7 @@ pub enum TrainError {
         batch: usize,
         loss: f64,
     },
-    #[error(
-        "train.device is `cuda` but libtorch sees no CUDA device{}",
-        no_cuda_hint()
-    )]
+    #[error("train.device is `cuda` but libtorch sees no CUDA device")]
     NoCuda,
     /// A cache entry of this training written by other code (see [`code_identity`]).
     #[error(
@@ -152,14 +149,6 @@ pub struct TrainReport {
     /// Seconds of `TrainableModel::prepare` (normalisation, anchors) plus, without a
     /// cached checkpoint, `TrainableModel::initialise` (e.g. a closed-form fit).
     pub prepare_seconds: f64,
-}
-
-/// Why libtorch may see no CUDA device: this build did not link libtorch_cuda.
-fn no_cuda_hint() -> String {
-    match crate::torch::cuda_linked() {
-        (true, _) => String::new(),
-        (false, why) => format!(" (libtorch_cuda is not linked: {why})"),
-    }
 }
 
 /// The device `train.device` names on this machine.
