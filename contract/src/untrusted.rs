@@ -1,7 +1,7 @@
 //! Decoding untrusted bytes with third-party decoders that may panic.
 //!
 //! The `parquet` and `arrow` crates panic on some malformed files instead of returning
-//! an error (found by `tests/fuzz.rs`: an out-of-bounds index in the RLE decoder,
+//! an error (found by `tests/integration/fuzz.rs`: an out-of-bounds index in the RLE decoder,
 //! `unimplemented!` for unknown type ids in the embedded Arrow schema, among others).
 //! A user's file must give a located error (exit 2), never a crash, so every reader of
 //! a user's Parquet file runs its decoding inside [`catch_decoder_panic`].

@@ -268,7 +268,7 @@ pub(crate) fn shifted_exponential(n: usize, state: u64) -> Vec<f64> {
 
 /// Exponential scores from ChaCha8 whose scale triples halfway; with `hostile`, every
 /// 37th score is one of inf, NaN, 0, −2, 1e300 (the former `suite!` of
-/// `tests/calibration_properties.rs`).
+/// `tests/integration/calibration_properties.rs`).
 fn chacha_stream(seed: u64, n: usize, hostile: bool) -> Vec<f64> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)

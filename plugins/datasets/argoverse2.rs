@@ -700,7 +700,7 @@ mod tests {
         })
     }
 
-    /// Regression (found by tests/fuzz.rs): one row at a huge timestep made the sliding
+    /// Regression (found by tests/integration/fuzz.rs): one row at a huge timestep made the sliding
     /// windows run to it — 2^50 windows, memory until the OOM killer; near i64::MAX
     /// the window arithmetic overflowed. Now the windows without an anchor row are
     /// counted, not visited.

@@ -22,7 +22,7 @@
 //!
 //! A model whose parameters include `path` needs a file (TorchScript, `torch.export`
 //! package, predictions file) and is reported as skipped: its own tests cover it
-//! (`engine/tests/training/external.rs`, `tests/torch_export.rs`).
+//! (`engine/tests/training/external.rs`, `tests/integration/torch_export.rs`).
 //!
 //! The binary has its own small test runner (`harness = false`): the checks are
 //! driven by the registry at run time, one case per model, and a filter selects cases

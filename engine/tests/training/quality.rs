@@ -89,9 +89,8 @@ fn mean_min_fde(m: &dyn BaseModel, data: &cuqds_contract::Trajectories, k: usize
 /// `linear` also in minFDE1. (At this budget the neural models' top mode is not yet
 /// reliably better than constant velocity — their mode classifiers are still close to
 /// uniform; with the budget of configs/models.yaml they beat it at k = 1 as well, see
-/// docs/models.md.)
-#[test]
-fn learned_models_beat_constant_velocity() {
+/// docs/models.md.) One test per model, so that libtest trains them side by side.
+fn beats_constant_velocity(yaml: &str) {
     one_thread();
     let data = load_data(
         "{name: synthetic, params: {train: 8000, val: 300, test: 2000}}",
@@ -108,21 +107,34 @@ fn learned_models_beat_constant_velocity() {
         lr: 2e-3,
         ..quick_cfg()
     };
-    for yaml in [
-        "{name: linear}",
-        "{name: mlp, params: {hidden: [64, 64]}}",
-        "{name: gru, params: {hidden: 32}}",
-        "{name: transformer, params: {dim: 16}}",
-    ] {
-        let (m, _) = train_once(yaml, 1, &cfg, &data, None);
-        let got = [1, 6].map(|k| mean_min_fde(m.as_ref(), &data.test, k));
-        eprintln!("{yaml}: minFDE1/6 {got:?} vs constant velocity {base:?}");
-        let k1 = yaml.contains("linear");
-        assert!(
-            got[1] < base[1] && (!k1 || got[0] < base[0]),
-            "{yaml}: minFDE1/6 {got:?} vs constant velocity {base:?}"
-        );
-    }
+    let (m, _) = train_once(yaml, 1, &cfg, &data, None);
+    let got = [1, 6].map(|k| mean_min_fde(m.as_ref(), &data.test, k));
+    eprintln!("{yaml}: minFDE1/6 {got:?} vs constant velocity {base:?}");
+    let k1 = yaml.contains("linear");
+    assert!(
+        got[1] < base[1] && (!k1 || got[0] < base[0]),
+        "{yaml}: minFDE1/6 {got:?} vs constant velocity {base:?}"
+    );
+}
+
+#[test]
+fn linear_beats_constant_velocity() {
+    beats_constant_velocity("{name: linear}");
+}
+
+#[test]
+fn mlp_beats_constant_velocity() {
+    beats_constant_velocity("{name: mlp, params: {hidden: [64, 64]}}");
+}
+
+#[test]
+fn gru_beats_constant_velocity() {
+    beats_constant_velocity("{name: gru, params: {hidden: 32}}");
+}
+
+#[test]
+fn transformer_beats_constant_velocity() {
+    beats_constant_velocity("{name: transformer, params: {dim: 16}}");
 }
 
 #[test]

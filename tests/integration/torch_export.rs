@@ -1,17 +1,19 @@
 //! The `torch_export` model plugin (AOTInductor `.pt2` packages; issue 14) against
 //! the real PyTorch of the virtualenv: `scripts/export_model.py` exports one example
-//! model both ways (once per test binary: AOTInductor compiles C++, ~30–60 s on two
-//! cores) and writes the eager model's outputs on the test split; the plugin's
-//! predictions must match them and the `torchscript` plugin's, and a whole
+//! model both ways (once per test binary, started early by the `background` module:
+//! AOTInductor compiles C++, ~25 s on one core) and writes the eager model's outputs
+//! on the test split; the plugin's predictions must match them and the `torchscript` plugin's, and a whole
 //! `cuqds run` (torch_export + gpr with w2 = 0 + p_control) must work. Error cases:
 //! wrong J, wrong L, wrong modes / neighbours, a package for another device or
 //! another PyTorch, and the generated input checks of a package without metadata.
+use crate::common::repo;
 use cuqds_contract::{BuildCtx, PluginSpec, Problems, Splits};
 use cuqds_plugins::DATASETS;
 use cuqds_plugins_torch::MODELS;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
+use std::thread::JoinHandle;
 
 const K: usize = 3;
 const L: usize = 8;
@@ -35,7 +37,7 @@ fn build(yaml: &str) -> Result<Box<dyn cuqds_contract_torch::TorchModel>, Proble
 }
 
 fn python() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python")
+    repo().join(".venv/bin/python")
 }
 
 fn run_python(args: &[&str]) {
@@ -67,45 +69,66 @@ fn read_f32(path: &Path) -> Vec<f32> {
         .collect()
 }
 
-/// Export `example.pt2` and `example.pt` (K = 3, L = 8, J = 12) once per test binary.
+/// The export, started at most once per test binary on a thread of its own.
+static EXPORT: OnceLock<Mutex<Option<JoinHandle<Exported>>>> = OnceLock::new();
+
+/// Start exporting `example.pt2` and `example.pt` (K = 3, L = 8, J = 12) in the
+/// background, unless it has started already. The `background` module calls this
+/// first thing, so that the export's ~25 s of Python and g++ overlap the other
+/// modules' tests instead of holding this module's tests (and libtest's threads) up.
+pub fn start_export() {
+    EXPORT.get_or_init(|| Mutex::new(Some(std::thread::spawn(export))));
+}
+
+/// The finished export, waiting for it (and starting it) if need be.
 fn exported() -> &'static Exported {
     static E: OnceLock<Exported> = OnceLock::new();
+    start_export();
     E.get_or_init(|| {
-        // Kept for the whole binary (a static has no destructor): under target/tmp,
-        // which `cargo clean` removes, rather than in /tmp.
-        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR"))
-            .unwrap()
-            .keep();
-        let test = data(L, J).test;
-        let input: Vec<u8> = test
-            .history
-            .iter()
-            .flat_map(|&v| (v as f32).to_le_bytes())
-            .collect();
-        let inp = dir.join("history.f32");
-        std::fs::write(&inp, input).unwrap();
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/export_model.py");
-        let (k, l, j) = (K.to_string(), L.to_string(), J.to_string());
-        run_python(&[
-            script.to_str().unwrap(),
-            "--out",
-            dir.to_str().unwrap(),
-            "--modes",
-            &k,
-            "--obs-len",
-            &l,
-            "--pred-len",
-            &j,
-            "--eval",
-            inp.to_str().unwrap(),
-            dir.join("eager").to_str().unwrap(),
-        ]);
-        Exported {
-            modes: read_f32(&dir.join("eager.modes")),
-            logits: read_f32(&dir.join("eager.logits")),
-            dir,
-        }
+        let handle = EXPORT.get().unwrap().lock().unwrap().take();
+        // Taken by an earlier caller whose export panicked: report it here too.
+        let handle = handle.expect("the PyTorch export failed in another test (see there)");
+        handle
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
     })
+}
+
+fn export() -> Exported {
+    // Kept for the whole binary (a static has no destructor): under target/tmp,
+    // which `cargo clean` removes, rather than in /tmp.
+    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR"))
+        .unwrap()
+        .keep();
+    let test = data(L, J).test;
+    let input: Vec<u8> = test
+        .history
+        .iter()
+        .flat_map(|&v| (v as f32).to_le_bytes())
+        .collect();
+    let inp = dir.join("history.f32");
+    std::fs::write(&inp, input).unwrap();
+    let script = repo().join("scripts/export_model.py");
+    let (k, l, j) = (K.to_string(), L.to_string(), J.to_string());
+    run_python(&[
+        script.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--modes",
+        &k,
+        "--obs-len",
+        &l,
+        "--pred-len",
+        &j,
+        "--eval",
+        inp.to_str().unwrap(),
+        dir.join("eager").to_str().unwrap(),
+    ]);
+    Exported {
+        modes: read_f32(&dir.join("eager.modes")),
+        logits: read_f32(&dir.join("eager.logits")),
+        dir,
+    }
 }
 
 fn pt2() -> PathBuf {

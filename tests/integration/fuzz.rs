@@ -27,10 +27,11 @@
 //! (10,000 per parser). The generator is deterministic (a fixed ChaCha seed), so a
 //! failure reproduces; `CUQDS_FUZZ_SEED=<u64>` explores another sequence. Without the
 //! shipped samples the three dataset tests skip with a message (fail with `CI` set).
+use crate::common::{data_root, repo};
 use cuqds::contract::{BuildCtx, PluginSpec};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 const DEFAULT_CASES: u32 = 300;
@@ -42,12 +43,6 @@ fn cases() -> u32 {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(DEFAULT_CASES)
-}
-
-fn data_root() -> PathBuf {
-    std::env::var_os("CUQDS_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
 }
 
 /// A shipped sample file, or `None` (the test skips) when the data is missing outside CI.
@@ -294,7 +289,7 @@ fn fuzz_dataset(
 
 #[test]
 fn yaml_configs_never_panic() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let dir = repo().join("configs");
     let mut seeds: Vec<Vec<u8>> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())

@@ -1,17 +1,12 @@
 //! Real-data tests of the dataset loaders on the shipped samples in `../shared/data`
 //! (override with `CUQDS_DATA`). Without the data these tests print why they skip;
 //! with the `CI` environment variable set, missing data is a failure.
+use crate::common::{data_root, repo};
 use cuqds::config;
 use cuqds::contract::{BuildCtx, Dataset, PluginSpec, Splits, Trajectories, D};
 use cuqds::plugins::DATASETS;
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-
-fn data_root() -> PathBuf {
-    std::env::var_os("CUQDS_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
-}
+use std::path::PathBuf;
 
 /// The data folder `sub`, or `None` (test skipped) when it is missing outside CI.
 fn data(sub: &str) -> Option<PathBuf> {
@@ -232,7 +227,7 @@ fn eth_ucy_five_leave_one_out_splits() {
 
 #[test]
 fn shipped_configs_validate() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let dir = repo().join("configs");
     for (name, cells) in [
         ("argoverse1-city-shift.yaml", 3),
         ("eth-ucy.yaml", 15),
@@ -271,7 +266,7 @@ fn evaluate_cli_against_a_dataset_config() {
     let preds = dir.path().join("p.csv");
     std::fs::write(&preds, csv).unwrap();
     let out = dir.path().join("m.json");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/eth-ucy.yaml");
+    let config = repo().join("configs/eth-ucy.yaml");
     let run = std::process::Command::new(env!("CARGO_BIN_EXE_cuqds"))
         .args([
             "evaluate",
@@ -382,7 +377,7 @@ fn oracle_estimator_refuses_recorded_data_naming_the_dataset() {
 /// The `dataset:` spec of the first shipped config that names `name`, with the folder
 /// its relative paths resolve against.
 fn example_spec(name: &str) -> Option<(PluginSpec, PathBuf)> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let dir = repo().join("configs");
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())

@@ -1,5 +1,6 @@
 //! Integration tests of the harness: configuration errors, the CLI end to end on small
 //! synthetic data, determinism, and the libtorch setup.
+use crate::common::repo;
 use cuqds::config;
 use cuqds::plugins::CALIBRATORS;
 use std::path::{Path, PathBuf};
@@ -127,10 +128,6 @@ fn score_is_the_old_name_of_region() {
 fn every_problem_of_a_file_is_reported_at_once() {
     let got = problems("modle: 1\nalpha: 0\nmodel: {name: nope}\ncalibrator: {name: p_control, params: {beta: x}}\nmatrix: {seed: []}\n");
     assert_eq!(got.len(), 5, "{got:#?}");
-}
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
 #[test]
