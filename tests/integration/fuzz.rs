@@ -10,7 +10,7 @@
 //! (`truth_from_file`, and `evaluate` on mutated predictions), the `predictions` model's
 //! Parquet file, and a run directory's records (`config.yaml` and `result.json` through
 //! `cuqds::output::load_run`, as `tables`, `plot`, `merge` and `--resume` read them).
-//! The checkpoint cache reader is fuzzed in `engine/tests/training.rs`.
+//! The checkpoint cache reader is fuzzed in `engine/tests/training/cache.rs`.
 //!
 //! Inputs start from real files: the shipped samples in `../shared/data` (override with
 //! `CUQDS_DATA`; read from there, never copied into the repository — a temporary
