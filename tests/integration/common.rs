@@ -13,3 +13,10 @@ pub fn data_root() -> PathBuf {
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
 }
+
+/// The bytes of a run directory's `summary.json` (a run's reproducible record: two runs
+/// that must agree compare these).
+pub fn summary(run_dir: &Path) -> Vec<u8> {
+    let p = run_dir.join("summary.json");
+    std::fs::read(&p).unwrap_or_else(|e| panic!("cannot read {}: {e}", p.display()))
+}

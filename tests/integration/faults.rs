@@ -7,6 +7,7 @@
 //!   longer aborts, and after each crash checks that every file under a final name is
 //!   complete and that `--resume` ends with the uninterrupted `summary.json`.
 //! * SIGTERM during a run: exit 143, the complete cells are kept, `--resume` finishes.
+use crate::common::summary;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -89,7 +90,7 @@ fn a_crash_after_any_write_resumes_to_the_uninterrupted_summary() {
     let full = tmp.path().join("full/out");
     let o = run(&cfg, &full, false, None);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let want = std::fs::read(full.join("summary.json")).unwrap();
+    let want = summary(&full);
     // The write boundaries are independent runs (each in its own directory), tried by
     // two workers: the first n at which a run no longer aborts is the end, and every
     // n below it is a boundary that was crashed and resumed.
@@ -151,7 +152,7 @@ fn crash_and_resume(cfg: &Path, tmp: &Path, n: usize, want: &[u8]) -> bool {
         "resume after write {n}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let got = std::fs::read(out.join("summary.json")).unwrap();
+    let got = summary(&out);
     assert!(
         got == want,
         "resume after write {n} gives another summary.json"
@@ -210,10 +211,7 @@ fn resumes_to_the_full_summary(cfg: &Path, full: &Path, part: &Path, why: &str) 
     }
     let o = run(cfg, part, true, None);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(
-        std::fs::read(full.join("summary.json")).unwrap(),
-        std::fs::read(part.join("summary.json")).unwrap()
-    );
+    assert_eq!(summary(full), summary(part));
 }
 
 #[test]
@@ -295,7 +293,7 @@ fn a_crash_during_merge_merges_again_to_the_unsharded_summary() {
     std::fs::write(&cfg, MATRIX.replace("[split_cp, p_control]", "[split_cp]")).unwrap();
     let full = tmp.path().join("full/out");
     assert!(run(&cfg, &full, false, None).status.success());
-    let want = std::fs::read(full.join("summary.json")).unwrap();
+    let want = summary(&full);
     let shards: Vec<PathBuf> = (1..=2).map(|i| tmp.path().join(format!("s{i}"))).collect();
     for (i, dir) in shards.iter().enumerate() {
         let o = Command::new(env!("CARGO_BIN_EXE_cuqds"))
@@ -339,10 +337,7 @@ fn a_crash_during_merge_merges_again_to_the_unsharded_summary() {
             "merge again after write {n}: {}",
             String::from_utf8_lossy(&o.stderr)
         );
-        assert!(
-            std::fs::read(out.join("summary.json")).unwrap() == want,
-            "after write {n}"
-        );
+        assert!(summary(&out) == want, "after write {n}");
     }
     // 2 cells × (steps, result), config.yaml, summaries and tables.
     assert!(crashes >= 8, "only {crashes} write boundaries in merge");

@@ -1,6 +1,6 @@
 //! Integration tests of the harness: configuration errors, the CLI end to end on small
 //! synthetic data, determinism, and the libtorch setup.
-use crate::common::repo;
+use crate::common::{repo, summary};
 use cuqds::config;
 use cuqds::plugins::CALIBRATORS;
 use std::path::{Path, PathBuf};
@@ -306,8 +306,8 @@ fn end_to_end_run_writes_consistent_outputs() {
 #[test]
 fn same_config_and_seed_give_identical_summary() {
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let sa = std::fs::read(run_tiny(a.path()).join("summary.json")).unwrap();
-    let sb = std::fs::read(run_tiny(b.path()).join("summary.json")).unwrap();
+    let sa = summary(&run_tiny(a.path()));
+    let sb = summary(&run_tiny(b.path()));
     assert_eq!(sa, sb);
 }
 
@@ -360,10 +360,7 @@ fn parallel_jobs_give_the_same_summary() {
         ]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
-    assert_eq!(
-        std::fs::read_to_string(a.join("summary.json")).unwrap(),
-        std::fs::read_to_string(b.join("summary.json")).unwrap()
-    );
+    assert_eq!(summary(&a), summary(&b));
 }
 
 #[test]
@@ -924,10 +921,7 @@ fn two_processes_on_one_cache_train_a_key_once() {
     flags.sort();
     assert_eq!(flags, [false, true], "one process trains, the other loads");
     assert_eq!(entries(&cache), 1);
-    assert_eq!(
-        std::fs::read_to_string(a.join("summary.json")).unwrap(),
-        std::fs::read_to_string(b.join("summary.json")).unwrap()
-    );
+    assert_eq!(summary(&a), summary(&b));
 }
 
 #[test]
