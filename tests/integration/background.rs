@@ -9,7 +9,15 @@
 //! modules' tests run meanwhile. With a filter that skips this module, the first
 //! `torch_export` test starts the export itself, as before.
 
+/// Starts the export, after checking what it needs: a missing virtualenv fails here,
+/// first thing, with the fix, instead of in each `torch_export` test.
 #[test]
 fn start_the_torch_export() {
+    let python = crate::torch_export::python();
+    assert!(
+        python.is_file(),
+        "{} is missing: `bash scripts/setup.sh` creates the virtualenv",
+        python.display()
+    );
     crate::torch_export::start_export();
 }

@@ -36,7 +36,8 @@ fn build(yaml: &str) -> Result<Box<dyn cuqds_contract_torch::TorchModel>, Proble
     MODELS.build(&spec, &BuildCtx::standalone("model"))
 }
 
-fn python() -> PathBuf {
+/// The virtualenv's Python, with the PyTorch that libtorch comes from.
+pub fn python() -> PathBuf {
     repo().join(".venv/bin/python")
 }
 
