@@ -368,14 +368,7 @@ fn committed_regression_baseline_holds() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("reg");
     let cfg = repo().join("configs/regression.yaml");
-    let o = cuqds(&[
-        "run",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_quietly(&cfg, &out);
     let baseline = repo().join("results/baselines/regression.yaml");
     let o = cuqds(&[
         "check",
@@ -509,14 +502,7 @@ fn a_single_cell_run_names_its_configuration() {
     )
     .unwrap();
     let out = tmp.path().join("out");
-    let o = cuqds(&[
-        "run",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_quietly(&cfg, &out);
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("| model "), "{md}");
     let named = |l: &&str| {
