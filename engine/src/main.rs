@@ -1,5 +1,7 @@
 //! `cuqds-engine`: the `cuqds` command line with the libtorch backend. The `cuqds`
 //! launcher starts it for the verbs that need a model; it runs every verb.
-fn main() -> std::process::ExitCode {
-    cuqds::cli::main_with(Some(&cuqds_engine::TorchBackend))
+fn main() {
+    let code = cuqds::cli::run_with(Some(&cuqds_engine::TorchBackend));
+    // Skips libtorch's exit handlers (a third of a short run's CPU; see `exit_now`).
+    cuqds::cli::exit_now(code)
 }

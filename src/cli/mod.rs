@@ -148,7 +148,21 @@ impl Backend for NoBackend {
 
 /// Parse the command line, run it, print the error once and map it to the exit code.
 pub fn main_with(backend: Option<&dyn Backend>) -> ExitCode {
-    let cli = Cli::parse();
+    ExitCode::from(run_with(backend))
+}
+
+/// [`main_with`] as a plain exit status, for a `main` that ends the process itself
+/// (the engine's, through [`exit_now`]).
+pub fn run_with(backend: Option<&dyn Backend>) -> u8 {
+    // As `Cli::parse`, but returning: help, version and usage errors print here and
+    // give clap's status (0 or 2) instead of ending the process inside clap.
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return u8::try_from(e.exit_code()).unwrap_or(2);
+        }
+    };
     // A panic inside a plugin (e.g. a libtorch error surfacing through tch's unwrapping
     // wrappers) is a runtime failure: one line on stderr and exit code 1, no backtrace
     // unless RUST_BACKTRACE asks for it.
@@ -170,11 +184,36 @@ pub fn main_with(backend: Option<&dyn Backend>) -> ExitCode {
     }
     // The backend is only read; a panic ends the process right after.
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| dispatch(cli, backend))) {
-        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Ok(())) => 0,
         Ok(Err(e)) => {
             eprintln!("error: {e}");
-            ExitCode::from(e.exit_code())
+            e.exit_code()
         }
-        Err(_) => ExitCode::from(1),
+        Err(_) => 1,
     }
+}
+
+/// End the process with `code` once the verb has returned, without running the exit
+/// handlers of the libraries linked in.
+///
+/// libtorch's static destructors deregister every operator of its dispatcher, about a
+/// third of a short engine process's CPU time (0.13 of 0.4 s for `cuqds-engine
+/// --help`; docs/build.md), and they guard nothing of ours: by the time a verb
+/// returns, every file it wrote is closed, synced and renamed into place
+/// ([`crate::output::write_atomic`]), its temporary directories and locks are dropped,
+/// and the threads it started (all scoped) have joined. Only buffered output is left,
+/// flushed here first.
+pub fn exit_now(code: u8) -> ! {
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let _ = std::io::stderr().flush();
+    #[cfg(unix)]
+    // SAFETY: fflush(NULL) flushes every C stdio stream (libtorch's warnings may
+    // use them); _exit takes no pointers and does not return.
+    unsafe {
+        libc::fflush(std::ptr::null_mut());
+        libc::_exit(i32::from(code))
+    }
+    #[cfg(not(unix))]
+    std::process::exit(i32::from(code))
 }
