@@ -197,12 +197,12 @@ pub fn run_with(backend: Option<&dyn Backend>) -> u8 {
 /// handlers of the libraries linked in.
 ///
 /// libtorch's static destructors deregister every operator of its dispatcher, about a
-/// third of a short engine process's CPU time (0.13 of 0.4 s for `cuqds-engine
-/// --help`; docs/build.md), and they guard nothing of ours: by the time a verb
+/// third of a short engine process's CPU time (`cuqds-engine --help` 0.50 s with them,
+/// 0.34 s without; docs/build.md), and they guard nothing of ours: by the time a verb
 /// returns, every file it wrote is closed, synced and renamed into place
 /// ([`crate::output::write_atomic`]), its temporary directories and locks are dropped,
-/// and the threads it started (all scoped) have joined. Only buffered output is left,
-/// flushed here first.
+/// the pipeline's threads (scoped) have joined and rayon's pool is idle. Only buffered
+/// output is left, flushed here first.
 pub fn exit_now(code: u8) -> ! {
     use std::io::Write;
     let _ = std::io::stdout().flush();
