@@ -197,8 +197,8 @@ pub fn run_with(backend: Option<&dyn Backend>) -> u8 {
 /// handlers of the libraries linked in.
 ///
 /// libtorch's static destructors deregister every operator of its dispatcher, about a
-/// third of a short engine process's CPU time (`cuqds-engine --help` 0.50 s with them,
-/// 0.34 s without; docs/build.md), and they guard nothing of ours: by the time a verb
+/// fifth of a short engine process's time (`cuqds-engine --help` 0.37 s with them,
+/// 0.30 s without; docs/build.md), and they guard nothing of ours: by the time a verb
 /// returns, every file it wrote is closed, synced and renamed into place
 /// ([`crate::output::write_atomic`]), its temporary directories and locks are dropped,
 /// the pipeline's threads (scoped) have joined and rayon's pool is idle. Only buffered
