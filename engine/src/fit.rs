@@ -1,9 +1,11 @@
 //! Stage `fit` (SPEC §3 step 1): the group's model and estimator, each built once,
 //! then trained. Gradient-trained models go through the trainer (joint loss with the
 //! estimator's hook, checkpoint cache, per-training logs in the run directory); other
-//! models `fit`. The estimator's own post-hoc fit follows, on the trained model; both
-//! are then handed to the core pipeline as plain `dyn BaseModel` / `dyn Estimator`,
-//! the model behind [`Checked`], which checks every prediction it returns.
+//! models `fit`. The estimator's own post-hoc fit follows, on the trained model, or is
+//! restored from the cache of fits (`fit_cache.rs`); both are then handed to the core
+//! pipeline as plain `dyn BaseModel` / `dyn Estimator`, the model behind [`Checked`],
+//! which checks every prediction it returns.
+use crate::fit_cache::{probe_digest, weights_digest, FitCache};
 use crate::train::{TrainReport, Trainer};
 use cuqds::pipeline::{Fitted, GroupCtx, Loaded};
 use cuqds::Result;
@@ -61,13 +63,19 @@ pub fn fit(ctx: &GroupCtx, data: &Loaded) -> Result<Fitted> {
         model.fit(&data.splits.train, &data.splits.val)?;
         sp.finish();
     }
+    let weights = weights_digest(model.as_mut(), estimator.as_mut());
     let model = Checked::new(&cfg.model.name, model);
-    let sp = ctx.progress.spinner(format!(
-        "{} fitting estimator {}",
-        ctx.tag, cfg.estimator.name
-    ));
-    estimator.fit(&data.splits.train, &data.splits.val, &model)?;
-    sp.finish();
+    let probe = probe_digest(&model, &data.splits.train);
+    let cache = FitCache::new(ctx, data, weights.as_deref(), probe.as_deref());
+    if !restore_fit(ctx, &cache, data, estimator.as_mut())? {
+        let sp = ctx.progress.spinner(format!(
+            "{} fitting estimator {}",
+            ctx.tag, cfg.estimator.name
+        ));
+        estimator.fit(&data.splits.train, &data.splits.val, &model)?;
+        sp.finish();
+        cache.save(estimator.as_ref())?;
+    }
     report_fit(ctx, estimator.as_ref())?;
     Ok(Fitted {
         model: Box::new(model),
@@ -107,6 +115,41 @@ fn train(
         crate::train::write_run_log(&dir, &report, &ids)?;
     }
     Ok(())
+}
+
+/// Restore the estimator's fit from the cache when an entry exists; `false`: it must
+/// be fitted. A damaged entry, or a state the estimator does not accept, is reported
+/// in one line and fitted over.
+fn restore_fit(
+    ctx: &GroupCtx,
+    cache: &FitCache,
+    data: &Loaded,
+    estimator: &mut dyn TorchEstimator,
+) -> Result<bool> {
+    let dir = cache.entry().map(|d| d.display().to_string());
+    let dir = dir.unwrap_or_default();
+    let name = &ctx.config().estimator.name;
+    let state = match cache.load() {
+        Ok(Some(state)) => state,
+        Ok(None) => return Ok(false),
+        Err(e) => {
+            let note = format!("ignoring the cached fit {dir} ({e}); fitting {name}");
+            ctx.progress.note(format!("{} {note}", ctx.tag));
+            return Ok(false);
+        }
+    };
+    match estimator.restore_fit(&data.splits.train, state) {
+        Ok(()) => {
+            let note = format!("reusing the cached fit of estimator {name} {dir}");
+            ctx.progress.note(format!("{} {note}", ctx.tag));
+            Ok(true)
+        }
+        Err(e) => {
+            let note = format!("ignoring the cached fit {dir} ({e}); fitting {name}");
+            ctx.progress.note(format!("{} {note}", ctx.tag));
+            Ok(false)
+        }
+    }
 }
 
 fn note_training(ctx: &GroupCtx, report: &TrainReport) {

@@ -6,6 +6,7 @@
 //! both to the core pipeline of `cuqds`. Its binary `cuqds-engine` runs every verb;
 //! the `cuqds` launcher starts it for `run`, `validate`, `plugins` and `info`.
 pub mod fit;
+pub mod fit_cache;
 pub mod torch;
 pub mod train;
 

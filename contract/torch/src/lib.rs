@@ -16,6 +16,7 @@
 pub mod train;
 
 pub use cuqds_contract::{BaseModel, Estimator, PluginError};
+use cuqds_contract::{PluginResult, Trajectories};
 pub use train::{Batch, Forward, JointLoss, TrainableModel};
 
 /// A base model (SPEC §1) as built by the `model` registry.
@@ -37,6 +38,39 @@ pub trait TorchEstimator: Estimator {
     fn joint(&mut self) -> Option<&mut dyn JointLoss> {
         None
     }
+    /// What the last [`Estimator::fit`] left, as named tensors (host numbers as f64
+    /// tensors), so that the engine can cache the fit: a later run with the same model
+    /// weights, data, specification and code restores it with [`Self::restore_fit`]
+    /// instead of fitting again. Default: `None` (the fit runs in every run).
+    fn fit_state(&self) -> Option<FitState> {
+        None
+    }
+    /// Make this estimator, built and prepared as before that fit, what `fit` on
+    /// `train` left: afterwards sigma, the online interface and
+    /// [`Estimator::fit_report`] are as after the fit, bit for bit (the estimator
+    /// suite checks it). Only called with a [`Self::fit_state`] of the same plugin.
+    fn restore_fit(&mut self, _train: &Trajectories, _state: FitState) -> PluginResult<()> {
+        Err(PluginError::runtime(
+            "this estimator's fit cannot be restored (it has no fit_state)",
+        ))
+    }
+}
+
+/// An estimator's fitted state by name ([`TorchEstimator::fit_state`]).
+pub type FitState = Vec<(String, tch::Tensor)>;
+
+/// Take the tensor `name` out of a [`FitState`], or say which one is missing.
+pub fn take_state(state: &mut FitState, name: &str) -> PluginResult<tch::Tensor> {
+    let i = state
+        .iter()
+        .position(|(n, _)| n == name)
+        .ok_or_else(|| PluginError::runtime(format!("the cached fit has no tensor `{name}`")))?;
+    Ok(state.swap_remove(i).1)
+}
+
+/// The f64 values of a state tensor (any kind; converted).
+pub fn state_values(t: &tch::Tensor) -> PluginResult<Vec<f64>> {
+    Vec::<f64>::try_from(t.to_kind(tch::Kind::Double).flatten(0, -1)).map_err(torch_error)
 }
 
 /// libtorch's error as a plugin error (the core contract does not know libtorch).

@@ -458,3 +458,95 @@ fn an_entry_trained_by_other_code_is_retrained_not_reused() {
     assert!(!r.cached);
     assert_eq!(r.code, cuqds_engine::train::code_identity());
 }
+
+/// The state files of the cached estimator fits under `cache`, with their bytes.
+fn fit_states(cache: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let Ok(dirs) = std::fs::read_dir(cache.join("fits")) else {
+        return Vec::new();
+    };
+    let mut out: Vec<_> = dirs
+        .map(|d| d.unwrap().path().join("state.safetensors"))
+        .filter(|p| p.exists())
+        .map(|p| {
+            let bytes = std::fs::read(&p).unwrap();
+            (p, bytes)
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// Post-hoc estimator fits (issue 25, warm reruns): saved after the fit, restored by
+/// the next run with the same weights (identical metrics, the fit not run: its entry
+/// left as it was), fitted over when damaged or under `--retrain`; and another
+/// model's weights are another entry.
+#[test]
+fn estimator_fits_are_cached_restored_and_refitted_when_damaged() {
+    one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let yaml = EXPERIMENT.replace(
+        "matrix:\n  calibrator: [none, split_cp]",
+        "calibrator: {name: split_cp}\n\
+         matrix:\n  model: [constant_velocity, mlp]\n  \
+         estimator: [spci, {name: direct, params: {fit_epochs: 1}}]",
+    );
+    let exp = parse(&yaml, "t", tmp.path()).unwrap();
+    let cache = tmp.path().join(".cache");
+    let run = |name: &str, retrain: bool| {
+        let opts = RunOptions {
+            cache: CacheOptions {
+                dir: Some(cache.clone()),
+                retrain,
+            },
+            run_dir: Some(tmp.path().join(name)),
+        };
+        metrics_of(&pipeline::run(&exp, &TorchBackend, &QUIET, &NoSink, 1, &opts).unwrap())
+    };
+    let first = run("a", false);
+    let states = fit_states(&cache);
+    // constant_velocity + spci, + direct (post hoc); mlp + spci. mlp + direct trains
+    // the head jointly: its fit keeps the trained head and leaves nothing to cache.
+    assert_eq!(states.len(), 3, "{states:?}");
+    let modified = |p: &Path| std::fs::metadata(p).unwrap().modified().unwrap();
+    let before: Vec<_> = states.iter().map(|(p, _)| modified(p)).collect();
+
+    assert_eq!(
+        run("b", false),
+        first,
+        "restored fits give the same metrics"
+    );
+    let after: Vec<_> = states.iter().map(|(p, _)| modified(p)).collect();
+    assert_eq!(
+        before, after,
+        "a restored fit is not fitted and saved again"
+    );
+
+    // A flipped byte: reported, fitted over (the same metrics), the entry rewritten.
+    let (path, bytes) = &states[0];
+    let mut bad = bytes.clone();
+    let last = bad.len() - 1;
+    bad[last] ^= 0x55;
+    std::fs::write(path, &bad).unwrap();
+    assert_eq!(run("c", false), first);
+    assert_eq!(
+        &std::fs::read(path).unwrap(),
+        bytes,
+        "the entry is fitted over"
+    );
+
+    // --retrain fits again and writes the same state.
+    assert_eq!(run("d", true), first);
+    assert_eq!(fit_states(&cache), states);
+
+    // Another seed: other weights and data, other entries.
+    let exp2 = parse(&yaml.replace("seed: 3", "seed: 4"), "t", tmp.path()).unwrap();
+    let opts = RunOptions {
+        cache: CacheOptions {
+            dir: Some(cache.clone()),
+            retrain: false,
+        },
+        run_dir: Some(tmp.path().join("e")),
+    };
+    pipeline::run(&exp2, &TorchBackend, &QUIET, &NoSink, 1, &opts).unwrap();
+    assert_eq!(fit_states(&cache).len(), 6);
+}

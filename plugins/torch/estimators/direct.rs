@@ -25,7 +25,7 @@ use cuqds_contract_torch::torch_error;
 use cuqds_contract_torch::train::{
     derive_seed, routed_residual, with_seed, Batch, Forward, JointLoss, ModelGrad,
 };
-use cuqds_contract_torch::TorchEstimator;
+use cuqds_contract_torch::{take_state, FitState, TorchEstimator};
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
@@ -302,5 +302,50 @@ impl Estimator for Direct {
 impl TorchEstimator for Direct {
     fn joint(&mut self) -> Option<&mut dyn JointLoss> {
         Some(self)
+    }
+    /// The head's variables after a post-hoc fit (its history scale included). After
+    /// joint training `fit` keeps the trained head and there is nothing to cache.
+    fn fit_state(&self) -> Option<FitState> {
+        if self.trained_jointly || self.net.is_none() {
+            return None;
+        }
+        let mut vars: FitState = self.vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        Some(
+            vars.into_iter()
+                .map(|(k, v)| (k, v.detach().to_device(Device::Cpu).copy()))
+                .collect(),
+        )
+    }
+    fn restore_fit(&mut self, train: &Trajectories, mut state: FitState) -> PluginResult<()> {
+        // The head's shape comes from the data, as in `fit`; its values from the state.
+        self.build_net(train);
+        let vars = self.vs.variables();
+        if vars.len() != state.len() {
+            return Err(PluginError::runtime(format!(
+                "direct: the cached fit holds {} tensors, the head has {}",
+                state.len(),
+                vars.len()
+            )));
+        }
+        let mut pairs = Vec::with_capacity(vars.len());
+        for (name, var) in vars {
+            let src = take_state(&mut state, &name)?;
+            if src.size() != var.size() {
+                return Err(PluginError::runtime(format!(
+                    "direct: the cached `{name}` has shape {:?}, the head expects {:?}",
+                    src.size(),
+                    var.size()
+                )));
+            }
+            pairs.push((var, src));
+        }
+        tch::no_grad(|| {
+            for (mut var, src) in pairs {
+                var.f_copy_(&src.to_device(var.device()).to_kind(var.kind()))
+                    .map_err(torch_error)?;
+            }
+            Ok(())
+        })
     }
 }

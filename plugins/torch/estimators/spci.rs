@@ -35,7 +35,7 @@ use cuqds_contract::{
 };
 use cuqds_contract_torch::torch_error;
 use cuqds_contract_torch::train::{Batch, Forward, JointLoss};
-use cuqds_contract_torch::TorchEstimator;
+use cuqds_contract_torch::{state_values, take_state, FitState, TorchEstimator};
 use serde::{Deserialize, Serialize};
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -387,6 +387,42 @@ impl TorchEstimator for SpciEstimator {
         } else {
             None
         }
+    }
+    /// Everything `sigma`, the online interface and `fit_report` read after a fit.
+    fn fit_state(&self) -> Option<FitState> {
+        let t = |v: &[f64]| Tensor::from_slice(v);
+        let recent: Vec<f64> = self.recent.iter().copied().collect();
+        Some(vec![
+            ("scale".into(), t(&[self.scale])),
+            ("bias".into(), t(&[self.bias])),
+            ("weights".into(), t(&self.weights)),
+            ("recent".into(), t(&recent)),
+            (
+                "trained_jointly".into(),
+                t(&[f64::from(u8::from(self.trained_jointly))]),
+            ),
+        ])
+    }
+    fn restore_fit(&mut self, _train: &Trajectories, mut state: FitState) -> PluginResult<()> {
+        let mut take = |name| state_values(&take_state(&mut state, name)?);
+        let (scale, bias) = (take("scale")?, take("bias")?);
+        let (weights, recent) = (take("weights")?, take("recent")?);
+        let jointly = take("trained_jointly")?;
+        if scale.len() != 1 || bias.len() != 1 || jointly.len() != 1 {
+            return Err(PluginError::runtime("spci: a cached scalar is not one value"));
+        }
+        if weights.len() != self.p.window || recent.len() > self.p.window {
+            return Err(PluginError::runtime(format!(
+                "spci: the cached fit has {} weights and {} recent magnitudes, the window is {}",
+                weights.len(),
+                recent.len(),
+                self.p.window
+            )));
+        }
+        (self.scale, self.bias, self.weights) = (scale[0], bias[0], weights);
+        self.recent = recent.into();
+        self.trained_jointly = jointly[0] != 0.0;
+        Ok(())
     }
 }
 

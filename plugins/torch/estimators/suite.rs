@@ -8,7 +8,10 @@
 //! * be causal: sigma_t unchanged when the outcomes of test steps ≥ t change (for a
 //!   batched estimator, which sees no outcome, t = 0: none may matter);
 //! * with a joint loss, fit after `prepare` + `finish(false)` (w2 = 0: nothing was
-//!   trained) exactly as without the hook.
+//!   trained) exactly as without the hook;
+//! * with a `fit_state`, built anew and restored from it (through a safetensors file)
+//!   give the fitted estimator's sigma and `fit_report` (the engine's cache of
+//!   post-hoc fits relies on it).
 //!
 //! The checks are functions over a factory, so that a new estimator is covered by its
 //! file and its registry line alone; the tests at the end show that each check fails
@@ -65,16 +68,25 @@ fn test_sigma(make: Factory, s: &Streams, test: &Trajectories) -> Result<Option<
     let mut est = make();
     est.fit(&s.train, &s.val, &Stay)
         .map_err(|e| format!("fit: {e}"))?;
+    Ok(drive(est.as_mut(), s, test)?.pop().flatten())
+}
+
+/// The sigma of the validation stream, then of `test`, of a fitted estimator driven
+/// like the pipeline.
+fn drive(
+    est: &mut dyn TorchEstimator,
+    s: &Streams,
+    test: &Trajectories,
+) -> Result<Vec<Option<Sigmas>>, String> {
     let predicted = |d: &Trajectories| Stay.predict(d).map_err(|e| e.to_string());
     let Some(online) = est.online() else {
         let sigma = |d: &Trajectories| {
             est.sigma(d, &predicted(d)?)
                 .map_err(|e| format!("sigma: {e}"))
         };
-        sigma(&s.val)?;
-        return sigma(test);
+        return Ok(vec![sigma(&s.val)?, sigma(test)?]);
     };
-    let mut out = None;
+    let mut out = Vec::new();
     for (stage, data) in [(Stage::Validation, &s.val), (Stage::Test, test)] {
         let res = top_mode_residuals(data, &predicted(data)?);
         let jd = data.pred_len * D;
@@ -94,7 +106,7 @@ fn test_sigma(make: Factory, s: &Streams, test: &Trajectories) -> Result<Option<
             sig.values.extend(v);
             online.observe(e);
         }
-        out = Some(sig);
+        out.push(Some(sig));
     }
     Ok(out)
 }
@@ -204,13 +216,51 @@ pub fn check_untrained_joint_is_post_hoc(make: Factory, s: &Streams) -> Check {
     }
 }
 
+/// An estimator with a [`TorchEstimator::fit_state`] that is built anew and restored
+/// from it (without `fit`) gives the fitted one's sigma on the validation and the test
+/// stream and its `fit_report`, bit for bit.
+/// The state goes through a safetensors file on the way, as in the engine's cache.
+pub fn check_restored_fit(make: Factory, s: &Streams) -> Check {
+    let mut fitted = make();
+    fitted
+        .fit(&s.train, &s.val, &Stay)
+        .map_err(|e| format!("fit: {e}"))?;
+    let Some(state) = fitted.fit_state() else {
+        return Ok(());
+    };
+    let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
+    let path = dir.path().join("fit.safetensors");
+    tch::Tensor::write_safetensors(&state, &path).map_err(|e| e.to_string())?;
+    let state = tch::Tensor::read_safetensors(&path).map_err(|e| e.to_string())?;
+    let mut restored = make();
+    restored
+        .restore_fit(&s.train, state)
+        .map_err(|e| format!("restore_fit: {e}"))?;
+    let report = |e: &dyn TorchEstimator| -> Vec<(String, u64)> {
+        let r = e.fit_report().into_iter();
+        r.map(|(k, v)| (k, v.to_bits())).collect()
+    };
+    if report(fitted.as_ref()) != report(restored.as_ref()) {
+        return Err("the restored fit has another fit_report".into());
+    }
+    let a = drive(fitted.as_mut(), s, &s.test)?;
+    let b = drive(restored.as_mut(), s, &s.test)?;
+    for (stage, (a, b)) in ["validation", "test"].iter().zip(a.iter().zip(&b)) {
+        if bits(a) != bits(b) {
+            return Err(format!("the restored fit gives another {stage} sigma"));
+        }
+    }
+    Ok(())
+}
+
 /// Every check of the suite, with the name of the one that failed.
 pub fn run_suite(make: Factory, s: &Streams) -> Check {
-    let checks: [(&str, CheckFn); 4] = [
+    let checks: [(&str, CheckFn); 5] = [
         ("sigma", check_sigma),
         ("deterministic", check_deterministic),
         ("causal", check_causal),
         ("untrained joint", check_untrained_joint_is_post_hoc),
+        ("restored fit", check_restored_fit),
     ];
     for (name, check) in checks {
         check(make, s).map_err(|e| format!("{name}: {e}"))?;
@@ -336,6 +386,37 @@ mod broken {
         }
     }
 
+    /// A fit whose cached state leaves out what the fit measured.
+    struct ForgetsOnRestore {
+        value: f64,
+    }
+    impl Estimator for ForgetsOnRestore {
+        fn fit(
+            &mut self,
+            t: &Trajectories,
+            _: &Trajectories,
+            _: &dyn BaseModel,
+        ) -> PluginResult<()> {
+            self.value = 1.0 + t.len() as f64;
+            Ok(())
+        }
+        fn sigma(&self, d: &Trajectories, _: &Predictions) -> PluginResult<Option<Sigmas>> {
+            Ok(Some(Sigmas::constant(d.len(), self.value)))
+        }
+    }
+    impl TorchEstimator for ForgetsOnRestore {
+        fn fit_state(&self) -> Option<cuqds_contract_torch::FitState> {
+            Some(vec![("unused".into(), Tensor::from_slice(&[0.0f64]))])
+        }
+        fn restore_fit(
+            &mut self,
+            _: &Trajectories,
+            _: cuqds_contract_torch::FitState,
+        ) -> PluginResult<()> {
+            Ok(())
+        }
+    }
+
     fn fails(make: Factory, check: CheckFn, what: &str) {
         let s = Streams::new();
         let e = check(make, &s).expect_err(what);
@@ -374,6 +455,11 @@ mod broken {
             &hook,
             check_untrained_joint_is_post_hoc,
             "ignores finish(false)",
+        );
+        fails(
+            &|| Box::new(ForgetsOnRestore { value: 1.0 }),
+            check_restored_fit,
+            "forgets its fit on restore",
         );
     }
 }
