@@ -67,6 +67,13 @@ pub fn fit(ctx: &GroupCtx, data: &Loaded) -> Result<Fitted> {
     let model = Checked::new(&cfg.model.name, model);
     let probe = probe_digest(&model, &data.splits.train);
     let cache = FitCache::new(ctx, data, weights.as_deref(), probe.as_deref());
+    let _lock = cache.lock(|holder| {
+        let who = holder.map_or("another group".into(), |h| h.to_string());
+        ctx.progress.note(format!(
+            "{} waiting for {who}, which fits the same estimator {}",
+            ctx.tag, cfg.estimator.name
+        ));
+    })?;
     if !restore_fit(ctx, &cache, data, estimator.as_mut())? {
         let sp = ctx.progress.spinner(format!(
             "{} fitting estimator {}",

@@ -13,8 +13,10 @@
 //! holds everything a fit depends on, the code identity included, so an entry of other
 //! code is simply not found (entries are a few kilobytes; old ones are not removed).
 //! `--retrain` fits again and overwrites; `train.cache: false` neither reads nor
-//! writes.
+//! writes. A lock per entry ([`FitCache::lock`]) makes a second group or process with
+//! the same fit wait for the first and restore its entry.
 use crate::train::{code_identity, resolve_device};
+use cuqds::output::lock::{EntryLock, Holder};
 use cuqds::pipeline::{GroupCtx, Loaded};
 use cuqds::Result;
 use cuqds_contract::{BaseModel, PluginError, Trajectories};
@@ -160,6 +162,18 @@ impl FitCache {
     /// The entry's directory, when fits are cached.
     pub fn entry(&self) -> Option<&Path> {
         self.entry.as_deref()
+    }
+
+    /// The lock on the entry, `<cache>/fits/<name>.lock` ([`EntryLock`]), to hold from
+    /// before [`Self::load`] until [`Self::save`]: a second group (or process) with
+    /// the same fit waits, then restores the entry, and two writers never interleave
+    /// their files. Taken after the checkpoint's lock, never before one, so the two
+    /// cannot deadlock. `waiting` is called once, with the holder, before a wait.
+    pub fn lock(&self, waiting: impl FnOnce(Option<Holder>)) -> Result<Option<EntryLock>> {
+        let Some(dir) = &self.entry else {
+            return Ok(None);
+        };
+        EntryLock::wait(&dir.with_extension("lock"), waiting).map(Some)
     }
 
     /// The cached state, when reuse is allowed and a complete entry exists. An error:

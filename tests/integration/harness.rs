@@ -825,10 +825,52 @@ matrix:
   estimator: [{name: constant, params: {value: 1}}, {name: constant, params: {value: 2}}]
 ";
 
+/// `constant_velocity` with a post-hoc `direct` fit of a second or so: the estimator
+/// fit is the group's only long stage (issue 25, the cache of estimator fits).
+const SHARED_FIT: &str = "\
+name: shared-fit
+seed: 5
+dataset: {name: synthetic, params: {train: 6000, val: 300, test: 300}}
+model: {name: constant_velocity}
+estimator: {name: direct, params: {fit_epochs: 4}}
+";
+
+#[test]
+fn two_processes_on_one_cache_fit_an_estimator_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let [cfg, cache, a, b] = ["fit.yaml", "cache", "a", "b"].map(|n| tmp.path().join(n));
+    std::fs::write(&cfg, SHARED_FIT).unwrap();
+    // Without -q: the notes say which process restored the fit.
+    let runs = [
+        spawn_noting(&cfg, &a, &cache, &[]),
+        spawn_noting(&cfg, &b, &cache, &[]),
+    ];
+    let mut restored = 0;
+    for r in runs {
+        let o = r.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{err}");
+        restored += err
+            .matches("reusing the cached fit of estimator direct")
+            .count();
+    }
+    assert_eq!(restored, 1, "one process fits, the other restores its fit");
+    let fits = std::fs::read_dir(cache.join("fits")).unwrap();
+    let entries = fits.filter(|e| e.as_ref().unwrap().path().is_dir()).count();
+    assert_eq!(entries, 1);
+    assert_eq!(summary(&a), summary(&b));
+}
+
 /// `cuqds run cfg --out out --cache-dir cache -q` plus `extra`, as a started child.
 fn spawn_run(cfg: &Path, out: &Path, cache: &Path, extra: &[&str]) -> std::process::Child {
+    let quiet: Vec<&str> = ["-q"].iter().chain(extra).copied().collect();
+    spawn_noting(cfg, out, cache, &quiet)
+}
+
+/// [`spawn_run`] without `-q`: the progress notes go to the child's stderr.
+fn spawn_noting(cfg: &Path, out: &Path, cache: &Path, extra: &[&str]) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_cuqds"))
-        .args(["run", cfg.to_str().unwrap(), "-q", "--out"])
+        .args(["run", cfg.to_str().unwrap(), "--out"])
         .args([out, Path::new("--cache-dir"), cache])
         .args(extra)
         .stdout(std::process::Stdio::null())
