@@ -136,27 +136,19 @@ fn restore_fit(
     let dir = cache.entry().map(|d| d.display().to_string());
     let dir = dir.unwrap_or_default();
     let name = &ctx.config().estimator.name;
-    let state = match cache.load() {
-        Ok(Some(state)) => state,
+    let restored = match cache.load() {
         Ok(None) => return Ok(false),
-        Err(e) => {
-            let note = format!("ignoring the cached fit {dir} ({e}); fitting {name}");
-            ctx.progress.note(format!("{} {note}", ctx.tag));
-            return Ok(false);
-        }
+        Ok(Some(state)) => estimator
+            .restore_fit(&data.splits.train, state)
+            .map_err(cuqds::Error::from),
+        Err(e) => Err(e),
     };
-    match estimator.restore_fit(&data.splits.train, state) {
-        Ok(()) => {
-            let note = format!("reusing the cached fit of estimator {name} {dir}");
-            ctx.progress.note(format!("{} {note}", ctx.tag));
-            Ok(true)
-        }
-        Err(e) => {
-            let note = format!("ignoring the cached fit {dir} ({e}); fitting {name}");
-            ctx.progress.note(format!("{} {note}", ctx.tag));
-            Ok(false)
-        }
-    }
+    let note = match &restored {
+        Ok(()) => format!("reusing the cached fit of estimator {name} {dir}"),
+        Err(e) => format!("ignoring the cached fit {dir} ({e}); fitting {name}"),
+    };
+    ctx.progress.note(format!("{} {note}", ctx.tag));
+    Ok(restored.is_ok())
 }
 
 fn note_training(ctx: &GroupCtx, report: &TrainReport) {
