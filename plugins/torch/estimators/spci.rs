@@ -409,7 +409,9 @@ impl TorchEstimator for SpciEstimator {
         let (weights, recent) = (take("weights")?, take("recent")?);
         let jointly = take("trained_jointly")?;
         if scale.len() != 1 || bias.len() != 1 || jointly.len() != 1 {
-            return Err(PluginError::runtime("spci: a cached scalar is not one value"));
+            return Err(PluginError::runtime(
+                "spci: a cached scalar is not one value",
+            ));
         }
         if weights.len() != self.p.window || recent.len() > self.p.window {
             return Err(PluginError::runtime(format!(
