@@ -15,7 +15,7 @@
 //! `--retrain` fits again and overwrites; `train.cache: false` neither reads nor
 //! writes. A lock per entry ([`FitCache::lock`]) makes a second group or process with
 //! the same fit wait for the first and restore its entry.
-use crate::train::{code_identity, resolve_device};
+use crate::train::{code_identity, resolve_device, save_tensors, sha256_hex};
 use cuqds::output::lock::{EntryLock, Holder};
 use cuqds::pipeline::{GroupCtx, Loaded};
 use cuqds::Result;
@@ -78,7 +78,7 @@ pub fn weights_digest(
         h.update(b"joint");
         digest_store(&mut h, j.var_store());
     }
-    Some(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    Some(hex(h))
 }
 
 /// Samples of the training split that [`probe_digest`] predicts.
@@ -100,7 +100,7 @@ pub fn probe_digest(model: &dyn BaseModel, train: &Trajectories) -> Option<Strin
     for v in preds.modes.iter().chain(&preds.probs) {
         h.update(v.to_bits().to_le_bytes());
     }
-    Some(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    Some(hex(h))
 }
 
 /// Everything a post-hoc fit depends on, as canonical JSON: the data, both
@@ -129,11 +129,9 @@ pub fn fit_key_json(ctx: &GroupCtx, data: &Loaded, weights: Option<&str>, probe:
     .to_string()
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+/// A finished hash in hex.
+fn hex(h: Sha256) -> String {
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn runtime(msg: String) -> cuqds::Error {
@@ -229,14 +227,7 @@ impl FitCache {
             _ => {}
         }
         let path = dir.join(STATE_FILE);
-        let tmp = path.with_extension("safetensors.tmp");
-        Tensor::write_safetensors(&state, &tmp)
-            .map_err(|e| runtime(format!("{}: {e}", tmp.display())))?;
-        std::fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| io("sync", &tmp, e))?;
-        std::fs::rename(&tmp, &path).map_err(|e| io("rename", &tmp, e))?;
-        cuqds::output::fault::durable_write(&path);
+        save_tensors(&state, &path).map_err(|e| runtime(format!("{}: {e}", path.display())))?;
         let bytes = std::fs::read(&path).map_err(|e| io("read", &path, e))?;
         let write = |name: &str, text: String| {
             cuqds::output::write_text(&dir.join(name), &text).map_err(cuqds::Error::from)

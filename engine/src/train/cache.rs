@@ -294,7 +294,8 @@ const MARKER: &str = "report.json";
 const MODEL_FILE: &str = "model.safetensors";
 const ESTIMATOR_FILE: &str = "estimator.safetensors";
 
-fn sha256_hex(bytes: &[u8]) -> String {
+/// Hex SHA-256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
         .iter()
         .map(|b| format!("{b:02x}"))
@@ -323,8 +324,13 @@ pub fn save_store(vs: &nn::VarStore, path: &Path) -> Result<(), TrainError> {
         .map(|(k, v)| (k, v.detach().to_device(Device::Cpu).contiguous()))
         .collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
+    save_tensors(&named, path)
+}
+
+/// Save named tensors as safetensors: to a temporary name, synced, then renamed.
+pub fn save_tensors(named: &[(String, Tensor)], path: &Path) -> Result<(), TrainError> {
     let tmp = path.with_extension("safetensors.tmp");
-    Tensor::write_safetensors(&named, &tmp)?;
+    Tensor::write_safetensors(named, &tmp)?;
     std::fs::File::open(&tmp)
         .and_then(|f| f.sync_all())
         .map_err(io(format!("cannot sync {}", tmp.display())))?;

@@ -34,8 +34,8 @@ mod optim;
 mod stopping;
 
 pub use cache::{
-    cache_key, cache_key_json, default_cache_dir, load_store, save_store, CacheOptions,
-    CheckpointCache,
+    cache_key, cache_key_json, default_cache_dir, load_store, save_store, save_tensors, sha256_hex,
+    CacheOptions, CheckpointCache,
 };
 pub use code::{code_files, code_identity};
 pub use optim::lr_at;
