@@ -552,6 +552,53 @@ pub fn parameter_count(vs: &nn::VarStore) -> usize {
     vs.trainable_variables().iter().map(|t| t.numel()).sum()
 }
 
+/// (variable, tensor) for every variable of `vs`, from `named` (a checkpoint file, a
+/// cached fit), after checking that the names, their number and every shape match:
+/// a mismatch means the tensors are of another network, and nothing is paired.
+/// `what` names the source in the error.
+pub fn pair_with_store(
+    vs: &nn::VarStore,
+    named: Vec<(String, Tensor)>,
+    what: &str,
+) -> PluginResult<Vec<(Tensor, Tensor)>> {
+    let mut named: std::collections::HashMap<String, Tensor> = named.into_iter().collect();
+    let vars = vs.variables();
+    if named.len() != vars.len() {
+        return Err(PluginError::runtime(format!(
+            "{what} holds {} tensors, the network has {}",
+            named.len(),
+            vars.len()
+        )));
+    }
+    let mut pairs = Vec::with_capacity(vars.len());
+    for (name, var) in vars {
+        let src = named
+            .remove(&name)
+            .ok_or_else(|| PluginError::runtime(format!("{what} has no tensor `{name}`")))?;
+        if src.size() != var.size() {
+            return Err(PluginError::runtime(format!(
+                "{what}: `{name}` has shape {:?}, the network expects {:?}",
+                src.size(),
+                var.size()
+            )));
+        }
+        pairs.push((var, src));
+    }
+    Ok(pairs)
+}
+
+/// Copy each source into its variable ([`pair_with_store`]), outside autograd, to the
+/// variable's device and kind.
+pub fn copy_pairs(pairs: impl IntoIterator<Item = (Tensor, Tensor)>) -> PluginResult<()> {
+    tch::no_grad(|| {
+        for (mut var, src) in pairs {
+            var.f_copy_(&src.to_device(var.device()).to_kind(var.kind()))
+                .map_err(crate::torch_error)?;
+        }
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

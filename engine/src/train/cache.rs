@@ -13,9 +13,8 @@
 use super::{io, log_csv, write_file, EpochLog, TrainError, TrainReport, CACHE_FORMAT};
 use cuqds::config::TrainConfig;
 use cuqds_contract::{PluginError, PluginSpec};
-use cuqds_contract_torch::train::{JointLoss, TrainableModel};
+use cuqds_contract_torch::train::{copy_pairs, pair_with_store, JointLoss, TrainableModel};
 use sha2::{Digest, Sha256};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::{Device, Tensor};
@@ -349,43 +348,12 @@ pub fn load_store(vs: &nn::VarStore, path: &Path) -> Result<(), TrainError> {
 /// (variable, tensor of the file) for every variable of `vs`, after checking names,
 /// count and shapes.
 fn checked_tensors(vs: &nn::VarStore, path: &Path) -> Result<Vec<(Tensor, Tensor)>, TrainError> {
-    let mut file: HashMap<String, Tensor> = Tensor::read_safetensors(path)?.into_iter().collect();
-    let vars = vs.variables();
-    if file.len() != vars.len() {
-        return Err(PluginError::runtime(format!(
-            "{} holds {} tensors, the model has {}",
-            path.display(),
-            file.len(),
-            vars.len()
-        ))
-        .into());
-    }
-    let mut pairs = Vec::with_capacity(vars.len());
-    for (name, var) in vars {
-        let src = file.remove(&name).ok_or_else(|| {
-            PluginError::runtime(format!("{} has no tensor `{name}`", path.display()))
-        })?;
-        if src.size() != var.size() {
-            return Err(PluginError::runtime(format!(
-                "{}: `{name}` has shape {:?}, the model expects {:?}",
-                path.display(),
-                src.size(),
-                var.size()
-            ))
-            .into());
-        }
-        pairs.push((var, src));
-    }
-    Ok(pairs)
+    let file = Tensor::read_safetensors(path)?;
+    Ok(pair_with_store(vs, file, &path.display().to_string())?)
 }
 
 fn copy_tensors(pairs: impl IntoIterator<Item = (Tensor, Tensor)>) -> Result<(), TrainError> {
-    tch::no_grad(|| -> Result<(), TrainError> {
-        for (mut var, src) in pairs {
-            var.f_copy_(&src.to_device(var.device()).to_kind(var.kind()))?;
-        }
-        Ok(())
-    })
+    Ok(copy_pairs(pairs)?)
 }
 
 #[cfg(test)]

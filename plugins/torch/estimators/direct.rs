@@ -23,9 +23,10 @@ use cuqds_contract::{
 };
 use cuqds_contract_torch::torch_error;
 use cuqds_contract_torch::train::{
-    derive_seed, routed_residual, with_seed, Batch, Forward, JointLoss, ModelGrad,
+    copy_pairs, derive_seed, pair_with_store, routed_residual, with_seed, Batch, Forward,
+    JointLoss, ModelGrad,
 };
-use cuqds_contract_torch::{take_state, FitState, TorchEstimator};
+use cuqds_contract_torch::{FitState, TorchEstimator};
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
@@ -317,35 +318,9 @@ impl TorchEstimator for Direct {
                 .collect(),
         )
     }
-    fn restore_fit(&mut self, train: &Trajectories, mut state: FitState) -> PluginResult<()> {
+    fn restore_fit(&mut self, train: &Trajectories, state: FitState) -> PluginResult<()> {
         // The head's shape comes from the data, as in `fit`; its values from the state.
         self.build_net(train);
-        let vars = self.vs.variables();
-        if vars.len() != state.len() {
-            return Err(PluginError::runtime(format!(
-                "direct: the cached fit holds {} tensors, the head has {}",
-                state.len(),
-                vars.len()
-            )));
-        }
-        let mut pairs = Vec::with_capacity(vars.len());
-        for (name, var) in vars {
-            let src = take_state(&mut state, &name)?;
-            if src.size() != var.size() {
-                return Err(PluginError::runtime(format!(
-                    "direct: the cached `{name}` has shape {:?}, the head expects {:?}",
-                    src.size(),
-                    var.size()
-                )));
-            }
-            pairs.push((var, src));
-        }
-        tch::no_grad(|| {
-            for (mut var, src) in pairs {
-                var.f_copy_(&src.to_device(var.device()).to_kind(var.kind()))
-                    .map_err(torch_error)?;
-            }
-            Ok(())
-        })
+        copy_pairs(pair_with_store(&self.vs, state, "direct: the cached fit")?)
     }
 }
